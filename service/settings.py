@@ -15,6 +15,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from slprnet.pipeline.types import IcpConfig
+
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
 MB = 1024 * 1024
 
@@ -57,6 +59,9 @@ class Settings(BaseSettings):
         access_log: log one line per HTTP request.
         warmup: run the model once before reporting ready.
         shutdown_grace_s: on SIGTERM / SIGINT, how long in-flight requests may take to finish.
+        pose_search_starts: start rotations of the multi-start pose search per instance
+            (:mod:`slprnet.pipeline.hypotheses`); 0 only refines the network's own pose (faster, and as
+            accurate once a model regresses rotations well).
     """
 
     model_config = SettingsConfigDict(env_prefix="SLPRNET_", protected_namespaces=(), extra="ignore")
@@ -79,6 +84,7 @@ class Settings(BaseSettings):
     access_log: bool = True
     warmup: bool = True
     shutdown_grace_s: float = Field(default=30.0, ge=0)
+    pose_search_starts: int = Field(default=IcpConfig().search_starts, ge=0)
 
     @field_validator("log_level", mode="before")
     @classmethod

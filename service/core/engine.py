@@ -35,7 +35,14 @@ import numpy as np
 from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
 from service.core.metrics import ServiceMetrics
 from service.settings import Settings
-from slprnet.pipeline.estimator import EstimateOptions, EstimateResult, ModelInfo, PoseEstimator
+from slprnet.pipeline.estimator import (
+    EstimateOptions,
+    EstimateResult,
+    IcpConfig,
+    ModelInfo,
+    PoseEstimator,
+    PostprocessConfig,
+)
 
 log = logging.getLogger(__name__)
 
@@ -147,7 +154,8 @@ class InferenceEngine:
                 "SLPRNET_OBJECTS_DIR"
             )
         try:
-            estimator = PoseEstimator(runner, info, [catalog.get(name) for name in info.class_names])
+            config = PostprocessConfig(icp=IcpConfig(search_starts=settings.pose_search_starts))
+            estimator = PoseEstimator(runner, info, [catalog.get(name) for name in info.class_names], config)
         except ValueError as exc:
             raise ModelUnavailable(f"model {path}: {exc}") from None
         log.info(

@@ -23,6 +23,13 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="report directory")
     parser.add_argument("--method", choices=["slprnet", "ppf", "fpfh"], default="slprnet")
     parser.add_argument("--no-icp", action="store_true", help="report the network's poses without ICP")
+    parser.add_argument(
+        "--search-starts",
+        type=int,
+        default=None,
+        help="start rotations of the pose search per instance (0: refine the network's pose only; "
+        "default: the pipeline's)",
+    )
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N scenes")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
     parser.add_argument(
@@ -38,10 +45,16 @@ def register(parser: argparse.ArgumentParser) -> None:
 def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
     if args.method == "slprnet":
         from slprnet.evaluation.detectors import SlprnetDetector, default_model_path, load_estimator
+        from slprnet.pipeline.types import IcpConfig, PostprocessConfig
 
         model = args.model or default_model_path()
+        config = None
+        if args.search_starts is not None:
+            if args.search_starts < 0:
+                raise CliError(f"--search-starts must be >= 0, got {args.search_starts}")
+            config = PostprocessConfig(icp=IcpConfig(search_starts=args.search_starts))
         try:
-            estimator = load_estimator(model, threads=args.threads)
+            estimator = load_estimator(model, threads=args.threads, config=config)
         except (FileNotFoundError, ValueError) as exc:
             raise CliError(str(exc)) from None
         return SlprnetDetector(estimator, icp=not args.no_icp), str(model)

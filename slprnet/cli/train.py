@@ -1,6 +1,6 @@
 """``slprnet train``: train SLPRNet on generated scene datasets.
 
-    slprnet train --data DIR --out RUN [--config FILE|NAME] [--resume] [--val-data DIR]
+    slprnet train --data DIR --out RUN [--config FILE|NAME] [--resume] [--init CKPT] [--val-data DIR]
                   [--device cpu|cuda] [--max-steps N] [--stop-after N] [--seed N] [--threads N]
                   [--no-progress] [--json]
 
@@ -39,6 +39,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--val-data", type=Path, default=None, help="validation dataset (default: hold out data.val_fraction)"
+    )
+    parser.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="start from this checkpoint's network weights (fine-tuning; fresh optimiser and schedule)",
     )
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (default cpu)")
     parser.add_argument(
@@ -143,6 +149,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             log=log,
             stop_after=args.stop_after,
+            init_from=args.init,
         )
     except (FileExistsError, FileNotFoundError, CheckpointError, FloatingPointError, TrainError) as exc:
         raise CliError(str(exc)) from None

@@ -61,6 +61,16 @@ class SlprnetDetector:
         self.options = EstimateOptions(icp=icp)
         self.name = name if icp else f"{name} (no ICP)"
 
+    def describe(self) -> dict[str, object]:
+        """The settings that decide the poses, for the report."""
+        icp = self.estimator.config.icp
+        return {
+            "icp": self.options.icp,
+            "icp_method": icp.method,
+            "search_starts": icp.search_starts if self.options.icp else 0,
+            "search_keep": icp.search_keep,
+        }
+
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:
         fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
         result = self.estimator.estimate_depth(scene.depth, fx, fy, cx, cy, scene.depth_scale, self.options)

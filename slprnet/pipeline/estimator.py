@@ -21,8 +21,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from slprnet.pipeline.postprocess import OUTPUT_KEYS, ClassSpec, check_outputs, postprocess
-from slprnet.pipeline.preprocess import PreprocessedCloud, depth_to_points, preprocess_points
+from slprnet.pipeline.hypotheses import search_and_refine
+from slprnet.pipeline.postprocess import (
+    OUTPUT_KEYS,
+    ClassSpec,
+    check_outputs,
+    postprocess,
+    suppress_duplicates,
+)
+from slprnet.pipeline.preprocess import (
+    PreprocessedCloud,
+    depth_to_points,
+    preprocess_points,
+    resample_indices,
+)
 from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
 from slprnet.pipeline.types import (
     NO_REFINEMENT,
@@ -63,6 +75,29 @@ class ModelOutputError(RuntimeError):
 
 def _ms(start: float) -> float:
     return (time.perf_counter() - start) * 1000.0
+
+
+def merge_passes(
+    outputs: Sequence[Mapping[str, np.ndarray]], inputs: Sequence[np.ndarray]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The network outputs of several resamplings of one cloud as one set of votes.
+
+    Args:
+        outputs: per pass, the per-cloud outputs (``sample_index`` (K,) into that pass's input, ...).
+        inputs: per pass, the (N, 3) network input.
+
+    Returns:
+        ``(outputs, points)``: the outputs concatenated along K with ``sample_index`` pointing into
+        ``points`` (passes x N, 3), the inputs stacked.
+    """
+    if len(outputs) == 1:
+        return dict(outputs[0]), inputs[0]
+    n = inputs[0].shape[0]
+    merged = {key: np.concatenate([o[key] for o in outputs]) for key in OUTPUT_KEYS}
+    merged["sample_index"] = np.concatenate(
+        [np.asarray(o["sample_index"], dtype=np.int64) + i * n for i, o in enumerate(outputs)]
+    )
+    return merged, np.concatenate(inputs)
 
 
 class PoseEstimator:
@@ -175,16 +210,30 @@ class PoseEstimator:
             )
             t_pre.append(_ms(start))
 
+        # Extra resamplings of each cloud ride in the same network call: more votes per part, so fewer
+        # sparsely sampled parts fall below the clustering's min_support.
+        passes = self.config.passes
+        batch = []
+        for p in pre:
+            batch.append(p.sampled)
+            for extra in range(1, passes):
+                idx = resample_indices(
+                    len(p.full), self.model_info.n_points, self.config.resample_seed + extra
+                )
+                batch.append(p.full[idx].astype(np.float32))
         start = time.perf_counter()
-        per_cloud = self._infer(np.stack([p.sampled for p in pre]))
+        outputs = self._infer(np.stack(batch))
         t_inf = _ms(start)
 
         results = []
         for b, (p, o, keep) in enumerate(zip(pre, opts, filters, strict=True)):
+            votes, voters = merge_passes(
+                outputs[b * passes : (b + 1) * passes], batch[b * passes : (b + 1) * passes]
+            )
             start = time.perf_counter()
             instances = postprocess(
-                per_cloud[b],
-                p.sampled,
+                votes,
+                voters,
                 self.classes,
                 self.config,
                 class_filter=keep,
@@ -287,6 +336,8 @@ class PoseEstimator:
 
     def _refine(self, instances: list[Instance], scene: SceneCloud) -> list[Instance]:
         icp: IcpConfig = self.config.icp
+        if icp.search_starts > 0:
+            return self._search(instances, scene)
         refined = []
         for inst in instances:
             spec = self.classes[inst.class_index - 1]
@@ -296,3 +347,25 @@ class PoseEstimator:
             )
             refined.append(inst.replace(R=R, t=t, refinement=refinement))
         return refined
+
+    def _search(self, instances: list[Instance], scene: SceneCloud) -> list[Instance]:
+        """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`); the score becomes the
+        share of the refined pose's visible side that the depth data confirms, and instances that
+        converged onto the same part merge."""
+        icp: IcpConfig = self.config.icp
+        found = []
+        for inst in instances:
+            spec = self.classes[inst.class_index - 1]
+            surface = self.surfaces.get(self.objects[spec.name])
+            result = search_and_refine(scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
+            if result is None:
+                # Fewer scene points near it than ICP needs: no part can be there.
+                continue
+            R, t, refinement, support = result
+            score = support.confirmed_fraction(icp.violation_weight)
+            found.append(inst.replace(R=R, t=t, refinement=refinement, score=score))
+        found.sort(key=lambda inst: -inst.score)
+        diameters = {spec.index: spec.diameter_m for spec in self.classes}
+        return suppress_duplicates(
+            found, diameters, self.config.nms_radius_factor, self.config.nms_across_classes
+        )

@@ -241,8 +241,10 @@ def average_rotation(
     return project_to_rotation(canon[inliers].mean(axis=0))
 
 
-def _suppress(instances: list[Instance], diameters: Mapping[int, float], radius_factor: float, across: bool):
-    """Greedy NMS on centres, ``instances`` sorted by decreasing score."""
+def suppress_duplicates(
+    instances: list[Instance], diameters: Mapping[int, float], radius_factor: float, across: bool
+) -> list[Instance]:
+    """Greedy NMS on centres, ``instances`` sorted by decreasing score; ``diameters`` by class index."""
     kept: list[Instance] = []
     for inst in instances:
         duplicate = False
@@ -328,7 +330,7 @@ def postprocess(
         )
     instances.sort(key=lambda inst: -inst.score)
     diameters = {index: spec.diameter_m for index, spec in specs.items()}
-    instances = _suppress(instances, diameters, config.nms_radius_factor, config.nms_across_classes)
+    instances = suppress_duplicates(instances, diameters, config.nms_radius_factor, config.nms_across_classes)
     threshold = config.min_score if min_score is None else min_score
     instances = [inst for inst in instances if inst.score >= threshold]
     cap = config.max_instances if max_instances is None else min(max_instances, config.max_instances)

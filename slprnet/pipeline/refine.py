@@ -221,10 +221,14 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pcd
 
 
-def _scene_target(crop: np.ndarray, diameter_m: float, config: IcpConfig) -> o3d.geometry.PointCloud:
+def scene_target(
+    crop: np.ndarray, diameter_m: float, voxel_factor: float, config: IcpConfig
+) -> o3d.geometry.PointCloud:
+    """Scene points ``crop`` (P, 3) as an ICP target: thinned to a voxel of ``voxel_factor`` diameters (0
+    keeps every point), with normals oriented towards the camera."""
     target = _cloud(crop)
-    if config.target_voxel_factor > 0:
-        target = target.voxel_down_sample(config.target_voxel_factor * diameter_m)
+    if voxel_factor > 0:
+        target = target.voxel_down_sample(voxel_factor * diameter_m)
     target.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(
             radius=config.normal_radius_factor * diameter_m, max_nn=config.normal_max_nn
@@ -302,7 +306,7 @@ def refine_pose(
     crop = scene.crop(t0, config.crop_radius_factor * diameter_m)
     if len(crop) < config.min_crop_points:
         return R0, t0, Refinement(method, 0.0, None, False)
-    target = _scene_target(crop, diameter_m, config)
+    target = scene_target(crop, diameter_m, config.target_voxel_factor, config)
     if len(target.points) < config.min_crop_points:
         return R0, t0, Refinement(method, 0.0, None, False)
 

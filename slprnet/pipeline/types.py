@@ -177,6 +177,21 @@ class IcpConfig:
             point within the final correspondence distance (occluded parts legitimately lower it).
         max_translation_factor, max_rotation_deg: accept ICP only if it moved the pose less than this
             (symmetry-aware); larger moves mean it slid onto a neighbour or the bin.
+        search_starts: start rotations of the multi-start pose search for an asymmetric object (fewer for
+            symmetric ones, see :func:`slprnet.pipeline.hypotheses.start_rotations`); the network's own
+            rotation is always tried too. 0 refines the network's pose only.
+        search_samples: model samples used by the search (every ``model_points // search_samples``-th).
+        search_distance_factors, search_iterations: rounds of point-to-point ICP (correspondence distance
+            per round, iterations per pose): all starts in the first round, survivors in the next.
+        search_survivors: poses that go on to the next round after each round but the last (one entry
+            fewer than ``search_distance_factors``; the last round keeps ``search_keep``).
+        search_crop_factor: scene points within this radius of the network's centre are searched (0.8:
+            the part's radius 0.5 plus the network's translation error).
+        search_voxel_factor: voxel size the searched scene points are thinned to.
+        search_keep: best search results refined coarse-to-fine; the best after refinement is returned.
+        depth_tolerance_factor: depth difference still counted as the same surface in the depth test
+            (floored at ``min_distance_m``).
+        violation_weight: weight of a model sample the camera sees through, against one that matches.
     """
 
     method: str = "generalized"
@@ -193,6 +208,16 @@ class IcpConfig:
     min_fitness: float = 0.3
     max_translation_factor: float = 0.25
     max_rotation_deg: float = 30.0
+    search_starts: int = 72
+    search_samples: int = 400
+    search_distance_factors: tuple[float, ...] = (0.25, 0.1)
+    search_survivors: tuple[int, ...] = (12,)
+    search_iterations: int = 15
+    search_crop_factor: float = 0.8
+    search_voxel_factor: float = 0.02
+    search_keep: int = 3
+    depth_tolerance_factor: float = 0.02
+    violation_weight: float = 2.0
 
     def __post_init__(self) -> None:
         if self.method not in ("generalized", "point_to_plane"):
@@ -201,6 +226,24 @@ class IcpConfig:
             raise ValueError(f"distance_factors must be positive, got {self.distance_factors}")
         if self.model_points < 10:
             raise ValueError(f"model_points must be >= 10, got {self.model_points}")
+        if self.search_starts < 0:
+            raise ValueError(f"search_starts must be >= 0, got {self.search_starts}")
+        if not 10 <= self.search_samples <= self.model_points:
+            raise ValueError(
+                f"search_samples must be in [10, model_points={self.model_points}], got {self.search_samples}"
+            )
+        if len(self.search_survivors) != len(self.search_distance_factors) - 1:
+            raise ValueError(
+                f"search_survivors needs one entry fewer than search_distance_factors "
+                f"{self.search_distance_factors}, got {self.search_survivors}"
+            )
+        if any(f <= 0 for f in self.search_distance_factors) or any(n < 1 for n in self.search_survivors):
+            raise ValueError(
+                f"search_distance_factors must be positive and search_survivors >= 1, got "
+                f"{self.search_distance_factors} and {self.search_survivors}"
+            )
+        if self.search_keep < 1:
+            raise ValueError(f"search_keep must be >= 1, got {self.search_keep}")
 
 
 @dataclass(frozen=True)
@@ -223,6 +266,8 @@ class PostprocessConfig:
         max_instances: at most this many instances per cloud, best score first.
         min_score: instances scoring below this are dropped.
         resample_seed: seed of the deterministic resampling to N points.
+        passes: resamplings of each cloud the network sees (seeds ``resample_seed + i``), their votes
+            clustered together; the network sees only N of the cloud's points and samples K of those.
         min_points: fewest points a cloud must keep after cleaning.
         icp: :class:`IcpConfig`.
     """
@@ -237,12 +282,15 @@ class PostprocessConfig:
     max_instances: int = 100
     min_score: float = 0.0
     resample_seed: int = 0
+    passes: int = 1
     min_points: int = 32
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
         if self.bandwidth_factor <= 0:
             raise ValueError(f"bandwidth_factor must be positive, got {self.bandwidth_factor}")
+        if self.passes < 1:
+            raise ValueError(f"passes must be >= 1, got {self.passes}")
         if self.min_support < 1:
             raise ValueError(f"min_support must be >= 1, got {self.min_support}")
         if self.max_instances < 1:

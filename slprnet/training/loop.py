@@ -126,8 +126,13 @@ def validate(
     return result
 
 
-def _write_run_config(run_dir: Path, config: TrainConfig, classes: ClassInfo) -> None:
-    data = {"config": config.to_dict(), "config_hash": config.hash(), "classes": classes.to_dict()}
+def _write_run_config(run_dir: Path, config: TrainConfig, classes: ClassInfo, init_from: str | None) -> None:
+    data = {
+        "config": config.to_dict(),
+        "config_hash": config.hash(),
+        "classes": classes.to_dict(),
+        "init_from": init_from,
+    }
     tmp = run_dir / ".config.json.tmp"
     tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     tmp.replace(run_dir / "config.json")
@@ -144,6 +149,7 @@ def train(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     stop_after: int | None = None,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train (or resume training) SLPRNet.
 
@@ -159,11 +165,15 @@ def train(
         log: where one-line messages go (default: nowhere).
         stop_after: stop after this many steps of this call (the schedule still spans
             ``config.train.steps``); ``last.pt`` is written, so a later ``resume`` continues.
+        init_from: a checkpoint whose network weights start this run (fine-tuning: the optimiser, the
+            schedule and the step count start afresh). Its model config and classes must equal this run's.
+            Ignored on ``resume`` (the run's own checkpoint wins).
 
     Raises:
         FileExistsError: ``run_dir`` already holds a run and ``resume`` is false.
         FileNotFoundError: ``resume`` without a ``last.pt``.
-        TrainError: the config or classes differ from the checkpoint's; CUDA asked for but absent.
+        TrainError: the config or classes differ from the checkpoint's (or ``init_from``'s); CUDA asked for
+            but absent.
         CheckpointError: ``last.pt`` is not a readable checkpoint.
         FloatingPointError: the loss became NaN or infinite.
     """
@@ -192,8 +202,22 @@ def train(
             )
     elif last_path.exists():
         raise FileExistsError(f"{run} already holds a training run; pass resume (--resume) or another --out")
+    initial: Checkpoint | None = None
+    if init_from is not None and resumed is None:
+        initial = load_checkpoint(init_from)
+        if initial.model_config.to_dict() != config.model.to_dict():
+            raise TrainError(
+                f"{init_from}: its model config differs from this run's (init needs the same network)"
+            )
+        if list(initial.class_names) != list(classes.names):
+            raise TrainError(
+                f"{init_from}: classes {initial.class_names} differ from the data's {list(classes.names)}"
+            )
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    _write_run_config(run, config, classes)
+    init_record = None if initial is None else str(init_from)
+    if resumed is not None and (run / "config.json").exists():
+        init_record = json.loads((run / "config.json").read_text(encoding="utf-8")).get("init_from")
+    _write_run_config(run, config, classes, init_record)
     metrics_path = run / "metrics.jsonl"
 
     loop = config.train
@@ -227,6 +251,9 @@ def train(
         if "python" in resumed.rng:
             random.setstate(_python_state(resumed.rng["python"]))
         say(f"resumed from {last_path} at step {step}")
+    elif initial is not None:
+        model.load_state_dict(initial.model_state)
+        say(f"initialised the network from {init_from} (trained {initial.step} steps there)")
 
     batcher = SampleBatcher(
         train_source,
@@ -265,7 +292,7 @@ def train(
             path,
         )
 
-    if resumed is None and model.sampler is not None:
+    if resumed is None and initial is None and model.sampler is not None:
         model.sampler.init_from_points(
             batcher.batch(0, 0)["points"].to(dev), torch.Generator().manual_seed(loop.seed)
         )

@@ -190,3 +190,31 @@ def test_bad_values_raise() -> None:
         quaternion_to_matrix([0.0, 0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="NaN"):
         euler_to_matrix([np.nan, 0.0, 0.0])
+
+
+def test_super_fibonacci_rotations_cover_so3() -> None:
+    from slprnet.geometry.rotations import super_fibonacci_rotations
+
+    H = super_fibonacci_rotations(72)
+    assert H.shape == (72, 3, 3)
+    np.testing.assert_allclose(H @ np.swapaxes(H, -1, -2), np.broadcast_to(np.eye(3), H.shape), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(H), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(H, super_fibonacci_rotations(72))  # deterministic
+    Q = random_rotations(2000, np.random.default_rng(3))
+    nearest = np.rad2deg(geodesic_angle(Q[:, None], H[None]).min(axis=1))
+    assert np.percentile(nearest, 95) < 45.0 and nearest.max() < 60.0
+    with pytest.raises(ValueError, match="positive integer"):
+        super_fibonacci_rotations(0)
+
+
+def test_rotation_to_axis() -> None:
+    from slprnet.geometry.rotations import rotation_to_axis
+
+    axis = np.array([0.0, 0.0, 1.0])
+    dirs = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 0.6, 0.8]])
+    R = rotation_to_axis(axis, dirs)
+    np.testing.assert_allclose(R @ axis, dirs, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    np.testing.assert_allclose(R[0], np.eye(3), atol=1e-12)  # the smallest rotation: none
+    with pytest.raises(ValueError, match=r"axis must have shape"):
+        rotation_to_axis(np.ones(4), dirs)

@@ -25,9 +25,12 @@ N_POINTS, K = 4096, 2048
 
 
 class OracleRunner:
-    """Ground-truth predictions for the points it is given (looked up in the labelled render)."""
+    """Ground-truth predictions for the points it is given (looked up in the labelled render); with
+    ``rotation_off_deg`` every rotation is turned that far about the camera's x axis, like a network that
+    places parts well but has not learned their rotations."""
 
-    def __init__(self, points, labels, truth, num_classes, seed=0):
+    def __init__(self, points, labels, truth, num_classes, seed=0, rotation_off_deg=0.0):
+        self.turn = axis_angle_to_matrix(np.array([np.deg2rad(rotation_off_deg), 0.0, 0.0]))
         self.tree = cKDTree(points)
         self.labels = labels
         self.truth = truth  # per instance: (class_index, R, t)
@@ -54,7 +57,7 @@ class OracleRunner:
                 center[m] = t + self.rng.normal(0, 0.002, (m.sum(), 3))
                 axes = self.rng.normal(size=(m.sum(), 3))
                 axes *= np.deg2rad(3.0) / np.linalg.norm(axes, axis=1, keepdims=True)
-                rotation[m] = R @ axis_angle_to_matrix(axes)
+                rotation[m] = self.turn @ R @ axis_angle_to_matrix(axes)
                 vis[m] = counts[i] / counts.max()
             logits[inst < 0, 0] = 5.0
             for key, value in zip(out, (idx, logits, center, rotation, vis), strict=True):
@@ -84,9 +87,11 @@ def scene(catalog):
     return frame, truth, info, {"bunny": bunny, "duck": duck}
 
 
-def make(scene, **config):
+def make(scene, rotation_off_deg=0.0, **config):
     frame, truth, info, objects = scene
-    runner = OracleRunner(frame.points, frame.point_labels, truth, info.num_classes)
+    runner = OracleRunner(
+        frame.points, frame.point_labels, truth, info.num_classes, rotation_off_deg=rotation_off_deg
+    )
     return PoseEstimator(runner, info, objects, PostprocessConfig(**config)), runner
 
 
@@ -166,6 +171,38 @@ def test_batch_runs_the_network_once(scene) -> None:
     assert [i.class_name for i in results[1].instances] == ["duck"]
     assert results[1].instances[0].refinement.converged
     assert results[0].timing_ms["inference"] == results[1].timing_ms["inference"]
+
+
+def test_pose_search_recovers_rotations_the_network_got_wrong(scene) -> None:
+    """120° off is far outside ICP's basin: refining the network's pose alone stays wrong; the default
+    multi-start search finds every part, and scores it by the share of its visible side the depth confirms."""
+    from slprnet.pipeline.types import IcpConfig
+
+    pts = scene[0].points
+    alone, _ = make(scene, rotation_off_deg=120.0, icp=IcpConfig(search_starts=0))
+    wrong = [dr for _, _, dr, _ in match(alone.estimate(pts).instances, scene[1])]
+    assert min(wrong) > 20.0, wrong
+    est, _ = make(scene, rotation_off_deg=120.0)
+    result = est.estimate(pts)
+    assert len(result.instances) == 3
+    for inst, dt, dr, _ in match(result.instances, scene[1]):
+        assert dt < 1e-3 and dr < 1.0, (dt, dr)
+        assert 0.7 < inst.score <= 1.0  # unoccluded parts on a floor, exactly placed
+
+
+def test_passes_merge_votes_in_one_network_call(scene) -> None:
+    est, runner = make(scene, passes=3)
+    result = est.estimate(scene[0].points, EstimateOptions(icp=False))
+    assert runner.batch_sizes == [3]  # three resamplings of one cloud, one call
+    assert len(result.instances) == 3
+    one, _ = make(scene)
+    single = one.estimate(scene[0].points, EstimateOptions(icp=False)).instances
+    # Three times the votes behind each part.
+    merged = sorted(i.support for i in result.instances)
+    alone = sorted(i.support for i in single)
+    assert all(m > 2 * a for m, a in zip(merged, alone, strict=True)), (merged, alone)
+    with pytest.raises(ValueError, match="passes must be >= 1"):
+        PostprocessConfig(passes=0)
 
 
 def test_contract_errors(scene) -> None:

@@ -1,0 +1,360 @@
+"""Multi-start pose search around a detected instance, and the depth test that ranks poses.
+
+Conventions: poses are ``T_camera_object`` (``p_camera = R @ p_object + t``), metres; the camera sits at the
+origin of the scene cloud's frame and looks along +z. Rotations act on column vectors.
+
+Why: ICP refines a pose only from inside its basin (about 30-45 degrees), and a network trained on a 2-core
+CPU places instances well (class and centre) long before it regresses their rotations well. So for every
+detected instance a set of start rotations spread over the object's symmetry quotient is tried from the
+network's centre, each refined by a few point-to-point ICP iterations against the camera-facing model side,
+and the results are ranked by how well they explain the depth data (:func:`depth_support`). The network's
+own rotation is always one of the starts, so a good network loses nothing.
+
+The depth test is the classic one of depth-based pose verification: a model point the camera should see is
+an *inlier* when the scene has a point at the same depth on its ray, *occluded* when the scene is nearer
+(something lies in front: no evidence either way), and a *violation* when the scene is farther (the camera
+sees through the place the model claims to fill). Rays are matched by direction, so it works for any cloud,
+with or without camera intrinsics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from slprnet.geometry.rotations import rotation_to_axis, super_fibonacci_rotations
+from slprnet.geometry.symmetry import Symmetry
+from slprnet.pipeline.refine import ModelSurface, SceneCloud, refine_pose, scene_target
+from slprnet.pipeline.types import IcpConfig, Refinement
+
+_REG = o3d.pipelines.registration
+# Scene rays compared with each model sample in the depth test.
+_NEIGHBOUR_RAYS = 4
+
+
+def fibonacci_directions(n: int, hemisphere: bool = False) -> np.ndarray:
+    """Near-uniform unit vectors on the sphere (or the ``z >= 0`` hemisphere), golden-angle spiral.
+
+    Args:
+        n: number of directions, ``>= 1``.
+        hemisphere: only the upper half (for axes whose sign does not matter).
+
+    Returns:
+        ``(n, 3)`` unit vectors.
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    i = np.arange(int(n), dtype=np.float64) + 0.5
+    z = 1.0 - i / n if hemisphere else 1.0 - 2.0 * i / n
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
+    theta = np.pi * (3.0 - np.sqrt(5.0)) * i
+    return np.stack([r * np.cos(theta), r * np.sin(theta), z], axis=1)
+
+
+def start_rotations(symmetry: Symmetry, n: int) -> np.ndarray:
+    """Start rotations for a pose search, spread over the object's rotations up to its symmetry.
+
+    ``n`` is the count for an asymmetric object. A finite group needs fewer (measured: 24 starts leave 95 %
+    of box or 12-fold dihedral rotations within 46 and 38 degrees of a start, as 72 do for an asymmetric
+    object), so it gets ``n // 3``; a revolution object only needs its axis direction, ``n // 4`` of them
+    (over a hemisphere when the axis may flip).
+
+    Args:
+        symmetry: the object's symmetry.
+        n: number of starts for an asymmetric object, ``>= 1``.
+
+    Returns:
+        ``(H, 3, 3)`` rotations, ``H >= 1``.
+    """
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if symmetry.kind == "revolution":
+        dirs = fibonacci_directions(max(n // 4, 1), hemisphere=symmetry.flip)
+        return rotation_to_axis(symmetry.axis, dirs)
+    if symmetry.kind == "finite" and len(symmetry.group) > 1:
+        return super_fibonacci_rotations(max(n // 3, 1))
+    return super_fibonacci_rotations(int(n))
+
+
+@dataclass(frozen=True)
+class DepthSupport:
+    """Outcome of the depth test of one pose: counts of camera-facing model samples."""
+
+    inliers: int
+    occluded: int
+    violations: int
+    unseen: int  # no scene ray near the sample's ray (outside the crop or a hole in the depth data)
+
+    @property
+    def facing(self) -> int:
+        return self.inliers + self.occluded + self.violations + self.unseen
+
+    def score(self, violation_weight: float, samples: int) -> float:
+        """Inliers minus weighted violations, per model sample.
+
+        A count, not a fraction of the facing samples: a fraction would prefer a part turned edge-on (few
+        facing samples, all of them inliers) to the true pose that explains the whole visible face.
+        """
+        return (self.inliers - violation_weight * self.violations) / float(max(samples, 1))
+
+    def confirmed_fraction(self, violation_weight: float) -> float:
+        """Share of the samples the camera should see that the depth data confirms, in ``[0, 1]``, less
+        the weighted violations: 1 for a fully visible, exactly placed part; occlusion lowers it, which
+        is what a robot choosing the next pick wants to know."""
+        net = self.inliers - violation_weight * self.violations
+        return float(np.clip(net / max(self.facing, 1), 0.0, 1.0))
+
+
+class RayIndex:
+    """Scene points indexed by their ray direction from the camera, for :func:`depth_support`.
+
+    Args:
+        points: ``(P, 3)`` scene points, camera frame, metres (a crop around one instance is enough).
+        angle_factor: two rays match when their angle is below this times the median angle between
+            neighbouring scene rays (the angular point spacing; 2 tolerates holes of one missing pixel).
+    """
+
+    def __init__(self, points: np.ndarray, angle_factor: float = 2.0) -> None:
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must have shape (P, 3), got {pts.shape}")
+        self.ranges = np.linalg.norm(pts, axis=1)
+        keep = self.ranges > 0
+        self.ranges = self.ranges[keep]
+        dirs = pts[keep] / self.ranges[:, None]
+        self.tree = cKDTree(dirs)
+        if len(dirs) >= 2:
+            spacing, _ = self.tree.query(dirs, k=2)
+            self.max_chord = float(angle_factor * np.median(spacing[:, 1]))
+        else:
+            self.max_chord = 0.0
+
+    def __len__(self) -> int:
+        return len(self.ranges)
+
+
+def depth_support(rays: RayIndex, model_points_camera: np.ndarray, tolerance_m: float) -> DepthSupport:
+    """The depth test of camera-facing model samples against the scene.
+
+    Args:
+        rays: the scene near the instance.
+        model_points_camera: ``(S, 3)`` camera-facing model samples under the pose, camera frame.
+        tolerance_m: depth difference still counted as the same surface (sensor noise plus model error).
+
+    Returns:
+        :class:`DepthSupport` counts.
+    """
+    pts = np.asarray(model_points_camera, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"model_points_camera must have shape (S, 3), got {pts.shape}")
+    if len(pts) == 0 or len(rays) == 0:
+        return DepthSupport(0, 0, 0, len(pts))
+    rng = np.linalg.norm(pts, axis=1)
+    # The few nearest rays, not the nearest one: along a silhouette the nearest ray may pass the part and
+    # hit the floor behind, which would read as a violation of an exactly placed pose.
+    k = min(_NEIGHBOUR_RAYS, len(rays))
+    chord, idx = rays.tree.query(pts / rng[:, None], k=k, distance_upper_bound=rays.max_chord)
+    chord, idx = chord.reshape(len(pts), k), idx.reshape(len(pts), k)
+    valid = np.isfinite(chord)
+    diff = np.where(valid, rays.ranges[np.minimum(idx, len(rays) - 1)] - rng[:, None], np.nan)
+    seen = valid.any(axis=1)
+    with np.errstate(invalid="ignore"):
+        match = (np.abs(diff) <= tolerance_m).any(axis=1)
+        nearer = (diff < -tolerance_m).any(axis=1)
+    inliers = int(np.count_nonzero(match))
+    occluded = int(np.count_nonzero(seen & ~match & nearer))
+    violations = int(np.count_nonzero(seen & ~match & ~nearer))
+    return DepthSupport(inliers, occluded, violations, int(np.count_nonzero(~seen)))
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    return pcd
+
+
+def facing_mask(points: np.ndarray, normals: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Which object-frame samples ``(S, 3)`` with normals ``(S, 3)`` face a camera at the origin under
+    ``(R (3, 3), t (3,))``; ``(S,)`` bool."""
+    p_cam = points @ R.T + t
+    return np.einsum("ij,ij->i", normals @ R.T, -p_cam) > 0.0
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Best pose of a multi-start search: ``R (3, 3)``, ``t (3,)``, its depth-test score and support."""
+
+    R: np.ndarray
+    t: np.ndarray
+    score: float
+    support: DepthSupport
+
+
+def _icp_round(
+    target: o3d.geometry.PointCloud,
+    rays: RayIndex,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    poses: list[tuple[np.ndarray, np.ndarray]],
+    distance_m: float,
+    iterations: int,
+    max_shift_m: float,
+    t_ref: np.ndarray,
+    tolerance_m: float,
+    violation_weight: float,
+) -> list[SearchResult]:
+    criteria = _REG.ICPConvergenceCriteria(max_iteration=int(iterations))
+    estimation = _REG.TransformationEstimationPointToPoint()
+    results: list[SearchResult] = []
+    for R0, t0 in poses:
+        mask = facing_mask(model_points, model_normals, R0, t0)
+        if np.count_nonzero(mask) < 10:
+            continue
+        T0 = np.eye(4)
+        T0[:3, :3] = R0
+        T0[:3, 3] = t0
+        reg = _REG.registration_icp(_cloud(model_points[mask]), target, distance_m, T0, estimation, criteria)
+        T = np.asarray(reg.transformation)
+        R, t = T[:3, :3], T[:3, 3]
+        if not np.all(np.isfinite(T)) or np.linalg.norm(t - t_ref) > max_shift_m:
+            continue
+        facing = model_points[facing_mask(model_points, model_normals, R, t)]
+        support = depth_support(rays, facing @ R.T + t, tolerance_m)
+        results.append(
+            SearchResult(R.copy(), t.copy(), support.score(violation_weight, len(model_points)), support)
+        )
+    results.sort(key=lambda r: r.score, reverse=True)
+    return results
+
+
+def search_pose(
+    target: o3d.geometry.PointCloud,
+    rays: RayIndex,
+    model_points: np.ndarray,
+    model_normals: np.ndarray,
+    starts: np.ndarray,
+    t0: np.ndarray,
+    diameter_m: float,
+    distance_factors: tuple[float, ...],
+    survivors: tuple[int, ...],
+    iterations: int,
+    tolerance_m: float,
+    violation_weight: float,
+) -> list[SearchResult]:
+    """Rounds of point-to-point ICP from every start rotation at centre ``t0``, best results surviving.
+
+    Round ``i`` runs ICP with correspondence distance ``distance_factors[i]`` diameters from the poses the
+    previous round left (the starts, in round 0) and keeps the best ``survivors[i]`` by depth-test score:
+    a wide first round pulls every start into the part's basin, tighter later ones settle the few
+    promising ones, so the ranking that picks the winners is made on well-fitted poses.
+
+    Args:
+        target: the scene near the instance (thinned), camera frame.
+        rays: the same scene for the depth test.
+        model_points, model_normals: ``(S, 3)`` object-frame samples (a few hundred suffice here).
+        starts: ``(H, 3, 3)`` start rotations.
+        t0: ``(3,)`` start centre.
+        diameter_m: object diameter.
+        distance_factors: ICP correspondence distance of each round, times the diameter.
+        survivors: results kept after each round (same length as ``distance_factors``).
+        iterations: ICP iterations per pose and round.
+        tolerance_m: depth-test tolerance.
+        violation_weight: weight of a violation against an inlier in the score.
+
+    Returns:
+        Up to ``survivors[-1]`` results, best first; poses that left the neighbourhood of ``t0`` (half a
+        diameter) are dropped.
+    """
+    if starts.ndim != 3 or starts.shape[1:] != (3, 3):
+        raise ValueError(f"starts must have shape (H, 3, 3), got {starts.shape}")
+    if len(distance_factors) == 0 or len(distance_factors) != len(survivors):
+        raise ValueError(
+            f"distance_factors and survivors need the same, non-zero length, got {distance_factors} and "
+            f"{survivors}"
+        )
+    t0 = np.asarray(t0, dtype=np.float64)
+    poses = [(R, t0) for R in starts]
+    results: list[SearchResult] = []
+    for factor, keep in zip(distance_factors, survivors, strict=True):
+        results = _icp_round(
+            target,
+            rays,
+            model_points,
+            model_normals,
+            poses,
+            factor * diameter_m,
+            iterations,
+            0.5 * diameter_m,
+            t0,
+            tolerance_m,
+            violation_weight,
+        )[: max(int(keep), 0)]
+        poses = [(r.R, r.t) for r in results]
+    return results
+
+
+def search_and_refine(
+    scene: SceneCloud,
+    R: np.ndarray,
+    t: np.ndarray,
+    surface: ModelSurface,
+    diameter_m: float,
+    symmetry: Symmetry,
+    config: IcpConfig,
+) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
+    """Multi-start search from the network's centre, coarse-to-fine ICP of the best starts, depth test.
+
+    Args:
+        scene: full-resolution scene points.
+        R: (3, 3), t: (3,) the network's pose (its rotation is one of the starts).
+        surface: the object's model samples.
+        diameter_m: object diameter.
+        symmetry: object symmetry (decides the start rotations).
+        config: search and ICP thresholds.
+
+    Returns:
+        ``(R, t, refinement, support)`` with ``support`` the depth test of the returned pose over the
+        visible model side (unoccluded by the model itself), or None when too few scene points lie near
+        the instance to judge any pose.
+    """
+    crop = scene.crop(np.asarray(t, dtype=np.float64), config.search_crop_factor * diameter_m)
+    if len(crop) < config.min_crop_points:
+        return None
+    rays = RayIndex(crop)
+    target = scene_target(crop, diameter_m, config.search_voxel_factor, config)
+    tolerance = max(config.depth_tolerance_factor * diameter_m, config.min_distance_m)
+    step = max(len(surface.points) // config.search_samples, 1)
+    starts = np.concatenate(
+        [np.asarray(R, dtype=np.float64)[None], start_rotations(symmetry, config.search_starts)]
+    )
+    candidates = search_pose(
+        target,
+        rays,
+        surface.points[::step],
+        surface.normals[::step],
+        starts,
+        t,
+        diameter_m,
+        config.search_distance_factors,
+        (*config.search_survivors, config.search_keep),
+        config.search_iterations,
+        tolerance,
+        config.violation_weight,
+    )
+    # The depth test judges every refined pose, so ICP needs no leash here: a move limit would only return
+    # the coarser search pose where fine ICP turned or slid it further (measured: AP 0.47 with the
+    # network path's 30 degree / 0.25 diameter limits, 0.52 without, 10 hard scenes).
+    unleashed = replace(config, max_rotation_deg=180.0, max_translation_factor=config.search_crop_factor)
+    best: tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None = None
+    best_score = -np.inf
+    for cand in candidates:
+        R1, t1, refinement = refine_pose(scene, cand.R, cand.t, surface, diameter_m, symmetry, unleashed)
+        visible = surface.points[surface.visible(R1, t1, config.facing_cos)]
+        support = depth_support(rays, visible @ R1.T + t1, tolerance)
+        score = support.score(config.violation_weight, len(surface.points))
+        if score > best_score:
+            best, best_score = (R1, t1, refinement, support), score
+    return best

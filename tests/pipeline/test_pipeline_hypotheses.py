@@ -1,0 +1,108 @@
+"""Multi-start pose search and the depth test, on ray-cast views of catalog objects."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import render
+
+from slprnet.geometry.pose_distance import pose_distance
+from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
+from slprnet.geometry.symmetry import Symmetry, parse_symmetry
+from slprnet.pipeline.hypotheses import (
+    DepthSupport,
+    RayIndex,
+    depth_support,
+    fibonacci_directions,
+    search_and_refine,
+    start_rotations,
+)
+from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
+from slprnet.pipeline.types import IcpConfig
+
+
+def test_fibonacci_directions_are_unit_and_spread() -> None:
+    d = fibonacci_directions(200)
+    assert d.shape == (200, 3)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-12)
+    assert abs(d.mean(axis=0)).max() < 0.02  # balanced over the sphere
+    half = fibonacci_directions(50, hemisphere=True)
+    assert half[:, 2].min() >= 0.0
+    with pytest.raises(ValueError, match="positive integer"):
+        fibonacci_directions(0)
+
+
+def test_start_rotations_follow_the_symmetry() -> None:
+    assert start_rotations(Symmetry.none(), 72).shape == (72, 3, 3)
+    assert start_rotations(parse_symmetry("box"), 72).shape == (24, 3, 3)
+    rev = start_rotations(parse_symmetry("revolution:z"), 72)
+    axes = rev @ np.array([0.0, 0.0, 1.0])
+    assert rev.shape == (18, 3, 3) and axes[:, 2].min() < -0.9 and axes[:, 2].max() > 0.9
+    flip = start_rotations(parse_symmetry("revolution:z:flip"), 72) @ np.array([0.0, 0.0, 1.0])
+    assert flip[:, 2].min() >= 0.0  # an axis and its opposite are the same pose
+    with pytest.raises(ValueError, match="positive integer"):
+        start_rotations(Symmetry.none(), 0)
+
+
+def test_depth_support_classifies_rays() -> None:
+    # A scene wall at 1 m seen over a 21 x 21 grid of rays.
+    u, v = np.meshgrid(np.linspace(-0.1, 0.1, 21), np.linspace(-0.1, 0.1, 21))
+    dirs = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    rays = RayIndex(dirs * 1.0)
+    on = dirs[:5] * 1.0  # on the wall
+    behind = dirs[5:8] * 1.2  # hidden by the wall: no evidence
+    in_front = dirs[8:10] * 0.8  # the camera sees the wall through these: impossible
+    outside = np.array([[0.5, 0.0, 1.0]])  # no scene ray there
+    s = depth_support(rays, np.concatenate([on, behind, in_front, outside]), tolerance_m=0.01)
+    assert s == DepthSupport(inliers=5, occluded=3, violations=2, unseen=1)
+    assert s.facing == 11
+    assert s.score(violation_weight=2.0, samples=10) == pytest.approx((5 - 4) / 10)
+    assert s.confirmed_fraction(violation_weight=2.0) == pytest.approx((5 - 4) / 11)
+    assert DepthSupport(1, 0, 3, 0).confirmed_fraction(2.0) == 0.0
+    with pytest.raises(ValueError, match=r"\(S, 3\)"):
+        depth_support(rays, np.zeros((4, 2)), 0.01)
+
+
+@pytest.mark.parametrize(
+    ("name", "turn_deg"),
+    [("bunny", 150.0), ("bracket", 100.0), ("gear", 70.0), ("candlestick", 120.0)],
+)
+def test_search_recovers_a_pose_icp_alone_cannot(catalog, name: str, turn_deg: float) -> None:
+    """From the right centre but a rotation far outside ICP's basin, the search finds the part again
+    (Siléane criterion: pose distance below 0.1 diameter), and plain refinement does not."""
+    obj = catalog.get(name)
+    R_true = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
+    t_true = np.array([0.01, -0.02, 0.6])
+    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
+    frame = render([(obj, R_true, t_true)], floor_z=far + 0.001)
+    scene = SceneCloud(frame.points)
+    surface = SurfaceCache(2000).get(obj)
+    R0 = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]) * np.deg2rad(turn_deg)) @ R_true
+    t0 = t_true + np.array([0.004, -0.003, 0.006])
+    config = IcpConfig()
+    result = search_and_refine(scene, R0, t0, surface, obj.diameter_m, obj.symmetry, config)
+    assert result is not None
+    R, t, _refinement, support = result
+    d = pose_distance(R, t, R_true, t_true, obj.Lambda, obj.symmetry)
+    assert d < 0.1 * obj.diameter_m, (d, np.rad2deg(geodesic_angle(R, R_true)))
+    assert support.confirmed_fraction(config.violation_weight) > 0.7  # an unoccluded, well-placed part
+    # Coarse-to-fine ICP from the network's pose alone does not get there.
+    R1, t1, _ = refine_pose(scene, R0, t0, surface, obj.diameter_m, obj.symmetry, config)
+    assert pose_distance(R1, t1, R_true, t_true, obj.Lambda, obj.symmetry) > 0.1 * obj.diameter_m
+
+
+def test_search_gives_up_on_an_empty_neighbourhood(bunny) -> None:
+    scene = SceneCloud(np.array([[0.0, 0.0, 1.0], [0.001, 0.0, 1.0]]))
+    surface = SurfaceCache(2000).get(bunny)
+    result = search_and_refine(
+        scene, np.eye(3), np.array([0.0, 0.0, 1.0]), surface, bunny.diameter_m, bunny.symmetry, IcpConfig()
+    )
+    assert result is None
+
+
+def test_search_config_is_checked() -> None:
+    with pytest.raises(ValueError, match="search_samples"):
+        IcpConfig(search_samples=5000)
+    with pytest.raises(ValueError, match="search_starts"):
+        IcpConfig(search_starts=-1)
