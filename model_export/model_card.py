@@ -35,6 +35,7 @@ VERSION = 1
 # The parts of an evaluation report (slprnet.evaluation.runner.evaluate) copied into the card.
 EVAL_KEYS = (
     "method",
+    "method_params",
     "mean_ap",
     "objects",
     "seconds_per_scene",

@@ -249,7 +249,8 @@ def check_parity(
         report.seconds = time.perf_counter() - start
         return report
 
-    config = PostprocessConfig()
+    # One pass: the check is of the graph; extra resamplings (PostprocessConfig.passes) only repeat it.
+    config = PostprocessConfig(passes=1)
     seed, min_points = config.resample_seed, config.min_points
     for i, cloud in enumerate(clouds):
         if len(cloud) < info.n_points:

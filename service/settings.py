@@ -15,7 +15,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from slprnet.pipeline.types import IcpConfig
+from slprnet.pipeline.types import IcpConfig, PostprocessConfig
 
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
 MB = 1024 * 1024
@@ -62,6 +62,7 @@ class Settings(BaseSettings):
         pose_search_starts: start rotations of the multi-start pose search per instance
             (:mod:`slprnet.pipeline.hypotheses`); 0 only refines the network's own pose (faster, and as
             accurate once a model regresses rotations well).
+        pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
     """
 
     model_config = SettingsConfigDict(env_prefix="SLPRNET_", protected_namespaces=(), extra="ignore")
@@ -85,6 +86,7 @@ class Settings(BaseSettings):
     warmup: bool = True
     shutdown_grace_s: float = Field(default=30.0, ge=0)
     pose_search_starts: int = Field(default=IcpConfig().search_starts, ge=0)
+    pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
 
     @field_validator("log_level", mode="before")
     @classmethod

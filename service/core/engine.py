@@ -154,7 +154,9 @@ class InferenceEngine:
                 "SLPRNET_OBJECTS_DIR"
             )
         try:
-            config = PostprocessConfig(icp=IcpConfig(search_starts=settings.pose_search_starts))
+            config = PostprocessConfig(
+                passes=settings.pose_passes, icp=IcpConfig(search_starts=settings.pose_search_starts)
+            )
             estimator = PoseEstimator(runner, info, [catalog.get(name) for name in info.class_names], config)
         except ValueError as exc:
             raise ModelUnavailable(f"model {path}: {exc}") from None

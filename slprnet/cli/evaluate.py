@@ -30,6 +30,12 @@ def register(parser: argparse.ArgumentParser) -> None:
         help="start rotations of the pose search per instance (0: refine the network's pose only; "
         "default: the pipeline's)",
     )
+    parser.add_argument(
+        "--passes",
+        type=int,
+        default=None,
+        help="resamplings of each cloud the network votes on (default: the pipeline's)",
+    )
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N scenes")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
     parser.add_argument(
@@ -49,10 +55,20 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
 
         model = args.model or default_model_path()
         config = None
-        if args.search_starts is not None:
-            if args.search_starts < 0:
+        if args.search_starts is not None or args.passes is not None:
+            if args.search_starts is not None and args.search_starts < 0:
                 raise CliError(f"--search-starts must be >= 0, got {args.search_starts}")
-            config = PostprocessConfig(icp=IcpConfig(search_starts=args.search_starts))
+            if args.passes is not None and args.passes < 1:
+                raise CliError(f"--passes must be >= 1, got {args.passes}")
+            defaults = PostprocessConfig()
+            config = PostprocessConfig(
+                passes=defaults.passes if args.passes is None else args.passes,
+                icp=IcpConfig(
+                    search_starts=defaults.icp.search_starts
+                    if args.search_starts is None
+                    else args.search_starts
+                ),
+            )
         try:
             estimator = load_estimator(model, threads=args.threads, config=config)
         except (FileNotFoundError, ValueError) as exc:

@@ -69,6 +69,7 @@ class SlprnetDetector:
             "icp_method": icp.method,
             "search_starts": icp.search_starts if self.options.icp else 0,
             "search_keep": icp.search_keep,
+            "passes": self.estimator.config.passes,
         }
 
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:

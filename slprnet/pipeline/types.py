@@ -267,7 +267,9 @@ class PostprocessConfig:
         min_score: instances scoring below this are dropped.
         resample_seed: seed of the deterministic resampling to N points.
         passes: resamplings of each cloud the network sees (seeds ``resample_seed + i``), their votes
-            clustered together; the network sees only N of the cloud's points and samples K of those.
+            clustered together; the network sees only N of the cloud's points and samples K of those, so a
+            sparsely sampled part may get too few votes in one pass (measured with v0.1 on 10 hard bins:
+            mean AP 0.52 with 1 pass, 0.60 with 3, 0.56 with 5 — noise is about 0.03 at 10 bins).
         min_points: fewest points a cloud must keep after cleaning.
         icp: :class:`IcpConfig`.
     """
@@ -282,7 +284,7 @@ class PostprocessConfig:
     max_instances: int = 100
     min_score: float = 0.0
     resample_seed: int = 0
-    passes: int = 1
+    passes: int = 3
     min_points: int = 32
     icp: IcpConfig = field(default_factory=IcpConfig)
 

@@ -9,6 +9,7 @@ same detections over both transports and both input kinds, identity rotations, p
 from __future__ import annotations
 
 import asyncio
+import queue
 import socket
 import threading
 import time
@@ -249,9 +250,19 @@ def test_stream_yields_every_answered_frame(url, api_key, scene) -> None:
         Frame(points=np.zeros((3, 3)), frame_id="bad"),  # too few points: an error reply, the stream goes on
         Frame(depth=scene.depth_u16(), frame_id="c"),
     ]
-    slow = (f for f in frames if time.sleep(0.8) is None)  # one at a time: nothing superseded
+    answered: queue.Queue = queue.Queue()
+
+    def one_at_a_time():  # the next frame only once the last was answered: nothing is superseded
+        for i, frame in enumerate(frames):
+            yield frame
+            if i < len(frames) - 1:
+                answered.get(timeout=60)
+
+    results = []
     with PoseClient(url, api_key=api_key) as client:
-        results = list(client.stream(slow, intrinsics=K, depth_scale=DEPTH_SCALE))
+        for r in client.stream(one_at_a_time(), intrinsics=K, depth_scale=DEPTH_SCALE):
+            results.append(r)
+            answered.put(r)
     by_id = {r.frame_id: r for r in results}
     assert set(by_id) == {"a", "b", "bad", "c"}
     assert [r.frame_index for r in results] == [0, 1, 2, 3]

@@ -174,3 +174,25 @@ def test_existing_output_is_kept_without_overwrite(exported: Exported, tmp_path:
     assert rc == 2
     assert out.read_bytes() == b"previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
+
+
+def test_eval_of_the_exported_model_records_the_pose_settings(
+    exported: Exported, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    base = ["eval", "--model", str(exported.onnx), "--data", str(exported.scenes), "--limit", "1"]
+    base += ["--no-plots", "--threads", "1"]
+    rc, _ = _run([*base, "--out", str(tmp_path / "r"), "--search-starts", "0", "--passes", "1"])
+    assert rc == 0
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["method_params"] == {
+        "icp": True,
+        "icp_method": "generalized",
+        "search_starts": 0,
+        "search_keep": 3,
+        "passes": 1,
+    }
+    assert main([*base, "--out", str(tmp_path / "bad"), "--search-starts", "-1"]) != 0
+    assert "--search-starts must be >= 0" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "bad"), "--passes", "0"]) != 0
+    assert "--passes must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

@@ -166,7 +166,7 @@ def test_batch_runs_the_network_once(scene) -> None:
     results = est.estimate_batch(
         [pts, pts[::2]], [EstimateOptions(icp=False), EstimateOptions(classes=["duck"])]
     )
-    assert runner.batch_sizes == [2]
+    assert runner.batch_sizes == [2 * est.config.passes]  # every resampling of both clouds in one call
     assert len(results[0].instances) == 3
     assert [i.class_name for i in results[1].instances] == ["duck"]
     assert results[1].instances[0].refinement.converged
@@ -195,7 +195,7 @@ def test_passes_merge_votes_in_one_network_call(scene) -> None:
     result = est.estimate(scene[0].points, EstimateOptions(icp=False))
     assert runner.batch_sizes == [3]  # three resamplings of one cloud, one call
     assert len(result.instances) == 3
-    one, _ = make(scene)
+    one, _ = make(scene, passes=1)
     single = one.estimate(scene[0].points, EstimateOptions(icp=False)).instances
     # Three times the votes behind each part.
     merged = sorted(i.support for i in result.instances)

@@ -33,17 +33,15 @@ def catalog():
 
 @pytest.fixture(scope="module")
 def scenes(model_server, catalog):
-    """Three easy-preset bins of the served model's classes."""
+    """Three bins like the shipped model's test split: hard preset (a pile in the bin, noise on), one class
+    per bin. The easy preset (a few parts spread flat over a wide floor) is outside what the model was
+    trained on: it found none of them."""
     from slprnet.scenes.generator import SceneGenerator, apply_preset
     from slprnet.scenes.scene_object import SceneObject
 
     info = httpx.get(f"{model_server.url}/v1/models", timeout=10).json()
     objects = [SceneObject.from_spec(catalog.get(c["name"])) for c in info["classes"]]
-    config = apply_preset(
-        "easy",
-        objects,
-        {"min_objects": 6, "max_objects": 10, "mode": "mixed" if len(objects) > 1 else "single"},
-    )
+    config = apply_preset("hard", objects, {"min_objects": 20, "max_objects": 30, "mode": "single"})
     gen = SceneGenerator(objects, config, nthreads=1)
     try:
         out = []
@@ -86,8 +84,13 @@ def recall(detections: list[dict], scene, catalog) -> float:
     return found / len(wanted)
 
 
-def http_key(dets: list[dict]) -> list[tuple]:
-    return [(d["class_name"], *np.round(d["matrix"], 9)) for d in dets]
+def same_detections(a: list[dict], b: list[dict]) -> bool:
+    """Same classes in the same order, poses equal within 1e-9 (ICP in Open3D is not bit-reproducible
+    from call to call; it differs by ~1e-13 m)."""
+    return len(a) == len(b) and all(
+        x["class_name"] == y["class_name"] and np.allclose(x["matrix"], y["matrix"], atol=1e-9, rtol=0)
+        for x, y in zip(a, b, strict=True)
+    )
 
 
 def test_http_every_encoding_matches_ground_truth(model_server, scenes, catalog) -> None:
@@ -100,7 +103,7 @@ def test_http_every_encoding_matches_ground_truth(model_server, scenes, catalog)
         "pcd": (pcd_bytes(pts), "application/x-pcd"),
         "json": (b'{"points": ' + str(pts.astype(np.float64).tolist()).encode() + b"}", "application/json"),
     }
-    keys = {}
+    found = {}
     recalls = {}
     with httpx.Client(base_url=model_server.url, timeout=120) as c:
         for name, (body, ctype) in bodies.items():
@@ -108,8 +111,8 @@ def test_http_every_encoding_matches_ground_truth(model_server, scenes, catalog)
             assert r.status_code == 200, (name, r.text)
             dets = r.json()["detections"]
             recalls[name] = recall(dets, scene, catalog)
-            keys[name] = http_key(dets)
-    assert all(k == keys["raw"] for k in keys.values())
+            found[name] = dets
+    assert all(same_detections(dets, found["raw"]) for dets in found.values())
     require(min(recalls.values()) >= MIN_RECALL, f"recall per encoding {recalls}")
 
 
@@ -166,8 +169,8 @@ def test_grpc_unary_matches_http_and_ground_truth(model_server, scenes, catalog)
         headers={"content-type": "application/octet-stream"},
         timeout=120,
     ).json()
-    assert http_key(grpc_dets(reply)) == http_key(http["detections"])
-    assert [d.score for d in reply.detections] == [d["score"] for d in http["detections"]]
+    assert same_detections(grpc_dets(reply), http["detections"])
+    np.testing.assert_allclose([d.score for d in reply.detections], [d["score"] for d in http["detections"]])
     unary_recall = recall(grpc_dets(reply), scene, catalog)
     require(unary_recall >= MIN_RECALL, f"gRPC unary recall {unary_recall:.2f}")
 

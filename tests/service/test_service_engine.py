@@ -165,3 +165,17 @@ def test_settings_from_environment(monkeypatch) -> None:
     assert s.model_path.parent.name == "artifacts" and s.model_path.parent.parent.name == "model_export"
     monkeypatch.setenv("SLPRNET_API_KEY", "k")
     assert Settings().api_key_bytes() == b"k"
+
+
+def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) -> None:
+    defaults = make_engine(transport_model)
+    assert defaults.estimator.config.icp.search_starts == 72 and defaults.estimator.config.passes == 3
+    defaults.close()
+    monkeypatch.setenv("SLPRNET_POSE_SEARCH_STARTS", "0")
+    monkeypatch.setenv("SLPRNET_POSE_PASSES", "1")
+    fast = make_engine(transport_model)
+    assert fast.estimator.config.icp.search_starts == 0 and fast.estimator.config.passes == 1
+    fast.close()
+    monkeypatch.setenv("SLPRNET_POSE_PASSES", "0")
+    with pytest.raises(ValueError, match="pose_passes"):
+        Settings()

@@ -93,7 +93,13 @@ def test_unary_with_icp_equals_http(stub, server) -> None:
         headers={"content-type": "application/octet-stream"},
         timeout=60,
     )
-    assert detections(reply) == http_detections(r.json())
+    # ICP (Open3D) is not bit-reproducible from call to call: the same request twice differs by ~1e-13 m
+    # in the refined pose (measured on the same process, OMP_NUM_THREADS=1). Equal within 1e-9 it must be.
+    grpc_dets, http_dets = detections(reply), http_detections(r.json())
+    assert len(grpc_dets) == len(http_dets)
+    for g, h in zip(grpc_dets, http_dets, strict=True):
+        assert (g[0], g[-2], g[-1]) == (h[0], h[-2], h[-1])
+        np.testing.assert_allclose(np.array(g[1:-2], dtype=float), np.array(h[1:-2], dtype=float), atol=1e-9)
 
 
 def test_unary_depth_encodings(stub, server) -> None:

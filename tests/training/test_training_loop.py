@@ -157,6 +157,33 @@ def test_train_refuses_to_clobber_or_mix_configs(tmp_path: Path, scenes: list) -
         train(_config(2), src, CLASSES, tmp_path / "none", resume=True, progress=False)
 
 
+def test_init_from_starts_with_the_checkpoints_weights(tmp_path: Path, scenes: list) -> None:
+    src = ListSource(scenes[:2])
+    train(_config(2), src, CLASSES, tmp_path / "base", progress=False)
+    base = load_checkpoint(tmp_path / "base" / "checkpoints" / "last.pt")
+    # Zero steps of fine-tuning would leave the weights as they were; one step moves them from there,
+    # with a fresh schedule (step count from 0) and the provenance recorded in the run's config.
+    tuned = train(_config(1), src, CLASSES, tmp_path / "tuned", progress=False, init_from=base.path)
+    assert tuned.steps == 1
+    after = load_checkpoint(tmp_path / "tuned" / "checkpoints" / "last.pt")
+    fresh = load_checkpoint(
+        train(_config(1), src, CLASSES, tmp_path / "fresh", progress=False).last_checkpoint
+    )
+    key = next(k for k, v in base.model_state.items() if v.dtype.is_floating_point and v.numel() > 8)
+    from_base = (after.model_state[key] - base.model_state[key]).abs().max()
+    from_fresh = (after.model_state[key] - fresh.model_state[key]).abs().max()
+    assert from_base < from_fresh
+    assert json.loads((tmp_path / "tuned" / "config.json").read_text())["init_from"] == str(base.path)
+    wider = TrainConfig.from_dict(
+        {**_config(1).to_dict(), "model": {**_config(1).model.to_dict(), "head_hidden": [8]}}
+    )
+    with pytest.raises(TrainError, match="model config differs"):
+        train(wider, src, CLASSES, tmp_path / "wider", progress=False, init_from=base.path)
+    renamed = ClassInfo(("a", "b"), CLASSES.symmetries, CLASSES.Lambda, CLASSES.diameters)
+    with pytest.raises(TrainError, match="classes"):
+        train(_config(1), src, renamed, tmp_path / "renamed", progress=False, init_from=base.path)
+
+
 def test_cli_reports_user_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run")]) == 2
     assert "no such dataset directory" in capsys.readouterr().err
