@@ -6,7 +6,7 @@ quaternions ``(x, y, z, w)``; matrices 4x4 row-major (as in the API).
 What it does:
 
 1. reads the served classes (``GET /v1/models``);
-2. generates one bin of those classes with exact ground truth (:mod:`slprnet.scenes`, the ``easy`` preset:
+2. generates one bin of those classes with exact ground truth (:mod:`slprnet.scenes`, the ``hard`` preset:
    physics drop, ray-cast depth);
 3. asks for poses twice with the SDK (``slprnet_client.PoseClient``): the point cloud over HTTP, the depth
    image over gRPC;
@@ -170,7 +170,9 @@ def accuracy(
 
 
 def make_scene(class_names: Sequence[str], n_objects: int, seed: int) -> dict[str, Any]:
-    """An ``easy`` bin (one layer, no noise) of ``n_objects`` parts of ``class_names``: the shard arrays."""
+    """A ``hard``-preset bin (a noisy pile, as in the shipped model's test split) of ``n_objects`` parts of
+    one of ``class_names``: the shard arrays. (The ``easy`` preset spreads a few parts flat over a wide
+    floor, which the shipped model never saw in training.)"""
     from slprnet.objects.catalog import load_catalog
     from slprnet.scenes.generator import SceneGenerator, apply_preset
     from slprnet.scenes.scene_object import SceneObject
@@ -178,13 +180,7 @@ def make_scene(class_names: Sequence[str], n_objects: int, seed: int) -> dict[st
     catalog = load_catalog()
     objects = [SceneObject.from_spec(catalog.get(name)) for name in class_names]
     config = apply_preset(
-        "easy",
-        objects,
-        {
-            "min_objects": n_objects,
-            "max_objects": n_objects,
-            "mode": "mixed" if len(objects) > 1 else "single",
-        },
+        "hard", objects, {"min_objects": n_objects, "max_objects": n_objects, "mode": "single"}
     )
     generator = SceneGenerator(objects, config, nthreads=1)
     try:
@@ -275,7 +271,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--http", default="http://127.0.0.1:8000", help="HTTP base URL")
     parser.add_argument("--grpc", default="127.0.0.1:50051", help="gRPC target host:port")
     parser.add_argument("--api-key", default=None, help="the service's API key, when it requires one")
-    parser.add_argument("--objects", type=int, default=8, help="parts in the bin (default %(default)s)")
+    parser.add_argument("--objects", type=int, default=20, help="parts in the bin (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
     parser.add_argument("--min-detections", type=int, default=0, help="fail below this many detections")

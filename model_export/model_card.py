@@ -137,6 +137,13 @@ def _run_records(checkpoint: Checkpoint) -> dict[str, Any]:
     run = checkpoint.path.parent.parent
     metrics = run / "metrics.jsonl"
     out: dict[str, Any] = {"run_dir": str(run)}
+    run_config = run / "config.json"
+    if run_config.is_file():
+        try:
+            # A fine-tuned run names the checkpoint its weights started from (slprnet train --init).
+            out["init_from"] = json.loads(run_config.read_text(encoding="utf-8")).get("init_from")
+        except json.JSONDecodeError:
+            pass
     if not metrics.is_file():
         return out
     last: dict[str, dict[str, Any]] = {}

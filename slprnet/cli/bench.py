@@ -76,8 +76,10 @@ def _frame(classes: list[str], n_objects: int, seed: int) -> tuple[np.ndarray, i
     catalog = load_catalog()
     objects = [SceneObject.from_spec(catalog.get(name)) for name in classes]
     intrinsics = CameraIntrinsics(width=WIDTH, height=HEIGHT, fx=FX, fy=FY, cx=CX, cy=CY)
+    # The hard preset: a pile in the bin, the distribution the shipped model was trained on (on the easy
+    # preset's flat, spread-out parts it proposes other instances, and the timing would not be the real one).
     config = apply_preset(
-        "easy",
+        "hard",
         objects,
         {
             "min_objects": n_objects,
