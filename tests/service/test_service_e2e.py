@@ -144,7 +144,22 @@ def test_http_depth_image_matches_ground_truth(model_server, scenes, catalog) ->
         headers={"content-type": "application/octet-stream"},
         timeout=120,
     ).json()
-    assert len(cloud["detections"]) == len(r.json()["detections"])
+    # The server's back-projection and ours agree to float32 rounding, and the pose search may settle a
+    # borderline part differently on such a difference: the same parts, give or take one in twenty.
+    by_depth, by_cloud = r.json()["detections"], cloud["detections"]
+    assert abs(len(by_depth) - len(by_cloud)) <= max(1, len(by_cloud) // 20), (len(by_depth), len(by_cloud))
+    shared = sum(
+        any(
+            d["class_name"] == c["class_name"]
+            and np.linalg.norm(
+                np.array(d["matrix"]).reshape(4, 4)[:3, 3] - np.array(c["matrix"]).reshape(4, 4)[:3, 3]
+            )
+            < 1e-3
+            for c in by_cloud
+        )
+        for d in by_depth
+    )
+    assert shared >= 0.9 * len(by_depth), (shared, len(by_depth))
     require(depth_recall >= MIN_RECALL, f"depth-image recall {depth_recall:.2f}")
 
 

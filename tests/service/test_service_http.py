@@ -87,7 +87,11 @@ def test_every_cloud_encoding_gives_the_same_detections(client, scene) -> None:
         "unnamed": ply_bytes(pts, binary=False),  # format from the magic bytes
     }
     for filename, data in uploads.items():
-        r = client.post("/v1/poses", files={"file": (filename, data, "application/octet-stream")})
+        r = client.post(
+            "/v1/poses",
+            files={"file": (filename, data, "application/octet-stream")},
+            params={"icp": "false"},  # as the base: the decoded points decide, not ICP
+        )
         assert r.status_code == 200, (filename, r.text)
         assert key(PoseResponse.model_validate(r.json())) == key(base), filename
 
