@@ -289,8 +289,10 @@ def run_episode(
             index = len(details) + 1
             seen = poses(capture, f"pick-{index:02d}")
             candidates = [p for p in seen.parts if p.name in specs and p.score >= config.min_score]
-            avoid = [p for p in seen.parts if p.name in specs and p.score < config.min_score]
-            plan, log = picker.plan(candidates + avoid, capture.points_world()) if candidates else (None, [])
+            # Low-score detections are not collision bodies: most are misplaced poses of parts detected better
+            # elsewhere (or of nothing), and as bodies they blocked every grasp near them (measured: 2 picks
+            # in 5 seeds). The fingers' sweep is still checked against the observed cloud itself.
+            plan, log = picker.plan(candidates, capture.points_world()) if candidates else (None, [])
             if plan is not None and plan.target.score < config.min_score:
                 plan = None  # low-score parts are obstacles only
             target_det = (
