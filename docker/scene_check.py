@@ -12,7 +12,8 @@ What it does:
    image over gRPC;
 4. checks every detection against the API contract (a known class, scores in [0, 1], a unit quaternion
    whose matrix is the rotation of ``matrix``, ``position`` equal to its translation, a rigid ``matrix``);
-5. with ``--min-recall`` / ``--min-precision``: matches detections to the ground truth with the Siléane
+5. with ``--min-recall`` / ``--min-precision``: matches the detections scoring at least ``--min-score``
+   (0.3: the demo's picking threshold) to the ground truth with the Siléane
    criterion (pose distance below 0.1 x diameter; instances more than half occluded need not be found) and
    requires the given recall and precision from each transport.
 
@@ -216,9 +217,15 @@ def run_checks(args: argparse.Namespace) -> dict[str, Any]:
         }
         intrinsics = dict(zip(("fx", "fy", "cx", "cy"), (float(v) for v in scene["intrinsics"]), strict=True))
         requests = {
-            "http_cloud": lambda: http.estimate(scene["points"], frame_id="check-http"),
+            "http_cloud": lambda: http.estimate(
+                scene["points"], frame_id="check-http", min_score=args.min_score
+            ),
             "grpc_depth": lambda: grpc.estimate_depth(
-                scene["depth"], intrinsics, float(scene["depth_scale"]), frame_id="check-grpc"
+                scene["depth"],
+                intrinsics,
+                float(scene["depth_scale"]),
+                frame_id="check-grpc",
+                min_score=args.min_score,
             ),
         }
         for label, send in requests.items():
@@ -275,6 +282,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
     parser.add_argument("--timeout", type=float, default=120.0, help="seconds per request")
     parser.add_argument("--min-detections", type=int, default=0, help="fail below this many detections")
+    parser.add_argument(
+        "--min-score",
+        type=float,
+        default=0.3,
+        help="ask only for detections scoring at least this (a robot's operating point; default %(default)s)",
+    )
     parser.add_argument("--min-recall", type=float, default=0.0, help="fail below this recall (0: no check)")
     parser.add_argument("--min-precision", type=float, default=0.0, help="fail below this precision")
     args = parser.parse_args(argv)

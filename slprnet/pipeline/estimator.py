@@ -227,6 +227,7 @@ class PoseEstimator:
 
         results = []
         for b, (p, o, keep) in enumerate(zip(pre, opts, filters, strict=True)):
+            searched = o.icp and self.config.icp.search_starts > 0
             votes, voters = merge_passes(
                 outputs[b * passes : (b + 1) * passes], batch[b * passes : (b + 1) * passes]
             )
@@ -237,13 +238,21 @@ class PoseEstimator:
                 self.classes,
                 self.config,
                 class_filter=keep,
-                max_instances=o.max_instances,
-                min_score=o.min_score,
+                # The search rescores every instance (the share of it the depth confirms): the request's
+                # score threshold and count apply to those final scores, not the network's.
+                max_instances=None if searched else o.max_instances,
+                min_score=0.0 if searched else o.min_score,
             )
             t_post = _ms(start)
             start = time.perf_counter()
             if o.icp and instances:
                 instances = self._refine(instances, SceneCloud(p.full))
+            if searched:
+                threshold = self.config.min_score if o.min_score is None else o.min_score
+                instances = [inst for inst in instances if inst.score >= threshold]
+                instances = instances[
+                    : self.config.max_instances if o.max_instances is None else o.max_instances
+                ]
             t_icp = _ms(start)
             timing = {
                 "preprocess": t_pre[b],

@@ -188,6 +188,12 @@ def test_pose_search_recovers_rotations_the_network_got_wrong(scene) -> None:
     for inst, dt, dr, _ in match(result.instances, scene[1]):
         assert dt < 1e-3 and dr < 1.0, (dt, dr)
         assert 0.7 < inst.score <= 1.0  # unoccluded parts on a floor, exactly placed
+    # A request's score threshold and count apply to the search's scores, not the network's (whose
+    # scores here are far lower: they would have dropped everything before the search).
+    strict = est.estimate(pts, EstimateOptions(min_score=0.7)).instances
+    assert len(strict) == 3 and all(i.score >= 0.7 for i in strict)
+    best = est.estimate(pts, EstimateOptions(max_instances=1)).instances
+    assert len(best) == 1 and best[0].score == max(i.score for i in result.instances)
 
 
 def test_passes_merge_votes_in_one_network_call(scene) -> None:
