@@ -15,6 +15,12 @@ an *inlier* when the scene has a point at the same depth on its ray, *occluded* 
 (something lies in front: no evidence either way), and a *violation* when the scene is farther (the camera
 sees through the place the model claims to fill). Rays are matched by direction, so it works for any cloud,
 with or without camera intrinsics.
+
+Measured with the shipped v0.2 model on the first 20 hard test_single bins (``slprnet eval``, see
+benchmarks/model/README.md): mean Siléane AP 0.028 refining the network's poses alone, 0.560 with the search
+(one pass), 0.614 with three passes; 1.2 / 4.8 / 7.0 s per bin on 2 cores. After the search, an instance's
+score is the share of its visible side the depth confirms (:meth:`DepthSupport.confirmed_fraction`): median
+0.81 for correct poses, 0.07 for wrong ones, which is what request score thresholds act on.
 """
 
 from __future__ import annotations
