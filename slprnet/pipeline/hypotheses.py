@@ -33,7 +33,14 @@ from scipy.spatial import cKDTree
 
 from slprnet.geometry.rotations import rotation_to_axis, super_fibonacci_rotations
 from slprnet.geometry.symmetry import Symmetry
-from slprnet.pipeline.refine import ModelSurface, SceneCloud, refine_pose, scene_target
+from slprnet.pipeline.refine import (
+    ModelSurface,
+    SceneCloud,
+    facing_mask,
+    point_cloud,
+    refine_pose,
+    scene_target,
+)
 from slprnet.pipeline.types import IcpConfig, Refinement
 
 _REG = o3d.pipelines.registration
@@ -176,19 +183,6 @@ def depth_support(rays: RayIndex, model_points_camera: np.ndarray, tolerance_m: 
     return DepthSupport(inliers, occluded, violations, int(np.count_nonzero(~seen)))
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    pcd = o3d.geometry.PointCloud()
-    pcd.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
-    return pcd
-
-
-def facing_mask(points: np.ndarray, normals: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Which object-frame samples ``(S, 3)`` with normals ``(S, 3)`` face a camera at the origin under
-    ``(R (3, 3), t (3,))``; ``(S,)`` bool."""
-    p_cam = points @ R.T + t
-    return np.einsum("ij,ij->i", normals @ R.T, -p_cam) > 0.0
-
-
 @dataclass(frozen=True)
 class SearchResult:
     """Best pose of a multi-start search: ``R (3, 3)``, ``t (3,)``, its depth-test score and support."""
@@ -222,7 +216,9 @@ def _icp_round(
         T0 = np.eye(4)
         T0[:3, :3] = R0
         T0[:3, 3] = t0
-        reg = _REG.registration_icp(_cloud(model_points[mask]), target, distance_m, T0, estimation, criteria)
+        reg = _REG.registration_icp(
+            point_cloud(model_points[mask]), target, distance_m, T0, estimation, criteria
+        )
         T = np.asarray(reg.transformation)
         R, t = T[:3, :3], T[:3, 3]
         if not np.all(np.isfinite(T)) or np.linalg.norm(t - t_ref) > max_shift_m:

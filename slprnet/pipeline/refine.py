@@ -187,6 +187,18 @@ class SceneCloud:
         return self.points[np.asarray(idx, dtype=np.int64)]
 
 
+def facing_mask(
+    points: np.ndarray, normals: np.ndarray, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0
+) -> np.ndarray:
+    """Which object-frame samples ``points`` (S, 3) with unit ``normals`` (S, 3) face a camera at the
+    origin under ``(R (3, 3), t (3,))``: cosine between normal and direction to the camera above
+    ``cos_min``. Returns (S,) bool."""
+    p_cam = points @ R.T + t
+    n_cam = normals @ R.T
+    to_camera = -p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
+    return np.sum(n_cam * to_camera, axis=1) > cos_min
+
+
 def camera_facing(surface: ModelSurface, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0) -> np.ndarray:
     """Which model samples face a camera at the origin under pose ``(R, t)``.
 
@@ -198,10 +210,7 @@ def camera_facing(surface: ModelSurface, R: np.ndarray, t: np.ndarray, cos_min: 
     Returns:
         (S,) bool.
     """
-    p_cam = surface.points @ R.T + t
-    n_cam = surface.normals @ R.T
-    to_camera = -p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
-    return np.sum(n_cam * to_camera, axis=1) > cos_min
+    return facing_mask(surface.points, surface.normals, R, t, cos_min)
 
 
 def rotation_change(R0: np.ndarray, R1: np.ndarray, symmetry: Symmetry) -> float:
@@ -215,7 +224,8 @@ def rotation_change(R0: np.ndarray, R1: np.ndarray, symmetry: Symmetry) -> float
     return float(np.min(geodesic_angle(R0 @ symmetry.group, R1)))
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+def point_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    """An Open3D cloud of (P, 3) points."""
     pcd = o3d.geometry.PointCloud()
     pcd.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
     return pcd
@@ -226,7 +236,7 @@ def scene_target(
 ) -> o3d.geometry.PointCloud:
     """Scene points ``crop`` (P, 3) as an ICP target: thinned to a voxel of ``voxel_factor`` diameters (0
     keeps every point), with normals oriented towards the camera."""
-    target = _cloud(crop)
+    target = point_cloud(crop)
     if voxel_factor > 0:
         target = target.voxel_down_sample(voxel_factor * diameter_m)
     target.estimate_normals(
@@ -317,13 +327,15 @@ def refine_pose(
         if len(source_pts) < _MIN_SOURCE_POINTS:
             ok = False
             break
-        T = _stage(_cloud(source_pts), target, max(factor * diameter_m, config.min_distance_m), T, config)
+        T = _stage(
+            point_cloud(source_pts), target, max(factor * diameter_m, config.min_distance_m), T, config
+        )
 
     def evaluate(pose: np.ndarray) -> tuple[float, float | None]:
         pts = _source(surface, pose, visible_only, config.facing_cos)
         if len(pts) == 0:
             return 0.0, None
-        ev = _REG.evaluate_registration(_cloud(pts), target, final_dist, pose)
+        ev = _REG.evaluate_registration(point_cloud(pts), target, final_dist, pose)
         return float(ev.fitness), (float(ev.inlier_rmse) if ev.fitness > 0 else None)
 
     if ok:
