@@ -7,7 +7,6 @@ the environment. Units: bytes, points, seconds.
 
 from __future__ import annotations
 
-import os
 from importlib import resources
 from pathlib import Path
 from typing import Literal
@@ -15,6 +14,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from slprnet.pipeline.parallel import available_cpus
 from slprnet.pipeline.types import IcpConfig, PostprocessConfig
 
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
@@ -27,14 +27,6 @@ def shipped_model_path() -> Path:
         return Path(str(resources.files("model_export").joinpath(SHIPPED_MODEL)))
     except ModuleNotFoundError:
         return Path(__file__).resolve().parents[1] / "model_export" / SHIPPED_MODEL
-
-
-def available_cpus() -> int:
-    """CPUs this process may run on (its affinity mask, which containers and ``taskset`` narrow)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 class Settings(BaseSettings):
@@ -62,6 +54,8 @@ class Settings(BaseSettings):
         pose_search_starts: start rotations of the multi-start pose search per instance
             (:mod:`slprnet.pipeline.hypotheses`); 0 only refines the network's own pose (faster, and as
             accurate once a model regresses rotations well).
+        pose_workers: threads that refine one frame's instances side by side, shared by all requests
+            (default: the CPUs this process may use).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
     """
 
@@ -86,6 +80,7 @@ class Settings(BaseSettings):
     warmup: bool = True
     shutdown_grace_s: float = Field(default=30.0, ge=0)
     pose_search_starts: int = Field(default=IcpConfig().search_starts, ge=0)
+    pose_workers: int = Field(default_factory=available_cpus, ge=1)
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
 
     @field_validator("log_level", mode="before")

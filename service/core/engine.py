@@ -157,7 +157,13 @@ class InferenceEngine:
             config = PostprocessConfig(
                 passes=settings.pose_passes, icp=IcpConfig(search_starts=settings.pose_search_starts)
             )
-            estimator = PoseEstimator(runner, info, [catalog.get(name) for name in info.class_names], config)
+            estimator = PoseEstimator(
+                runner,
+                info,
+                [catalog.get(name) for name in info.class_names],
+                config,
+                workers=settings.pose_workers,
+            )
         except ValueError as exc:
             raise ModelUnavailable(f"model {path}: {exc}") from None
         log.info(

@@ -36,6 +36,15 @@ def register(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="resamplings of each cloud the network votes on (default: the pipeline's)",
     )
+    parser.add_argument(
+        "--sampler",
+        choices=["learned", "fps", "rs", "gs"],
+        default=None,
+        help="feed a checkpoint's pose network from this sampler (rs: random; default: the model's own)",
+    )
+    parser.add_argument(
+        "--points", type=int, default=None, help="K, the points the sampler keeps (default: the model's)"
+    )
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N scenes")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
     parser.add_argument(
@@ -69,8 +78,13 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
                     else args.search_starts
                 ),
             )
+        if args.points is not None and args.points < 1:
+            raise CliError(f"--points must be >= 1, got {args.points}")
+        sampler = {"rs": "random"}.get(args.sampler, args.sampler)
         try:
-            estimator = load_estimator(model, threads=args.threads, config=config)
+            estimator = load_estimator(
+                model, threads=args.threads, config=config, sampler=sampler, num_samples=args.points
+            )
         except (FileNotFoundError, ValueError) as exc:
             raise CliError(str(exc)) from None
         return SlprnetDetector(estimator, icp=not args.no_icp), str(model)

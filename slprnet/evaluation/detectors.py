@@ -23,23 +23,43 @@ def default_model_path() -> Path:
 
 
 def load_estimator(
-    model: str | os.PathLike[str], threads: int = 2, config: PostprocessConfig | None = None
+    model: str | os.PathLike[str],
+    threads: int = 2,
+    config: PostprocessConfig | None = None,
+    sampler: str | None = None,
+    num_samples: int | None = None,
 ) -> PoseEstimator:
-    """A :class:`PoseEstimator` for an ``.onnx`` model (onnxruntime) or a ``.pt`` checkpoint (torch)."""
+    """A :class:`PoseEstimator` for an ``.onnx`` model (onnxruntime) or a ``.pt`` checkpoint (torch).
+
+    ``sampler`` (``learned``, ``fps``, ``random``, ``gs``) and ``num_samples`` (K) feed a checkpoint's pose
+    network from another sampler (:meth:`~slprnet.network.checkpoint.Checkpoint.build_model`); an ONNX
+    model has its sampler fused in and takes neither.
+
+    Raises:
+        FileNotFoundError: no such model.
+        ValueError: a sampler override for an ONNX model, or one the checkpoint cannot take.
+    """
     path = Path(model)
     if not path.exists():
         raise FileNotFoundError(f"model not found: {path}")
     catalog = load_catalog()
     if path.suffix == ".onnx":
+        if sampler is not None or num_samples is not None:
+            raise ValueError(
+                f"{path} has its sampler fused in; --sampler and --points need a .pt checkpoint "
+                "(e.g. runs/shipped-v2/checkpoints/best.pt from benchmarks/model/ship_model.sh)"
+            )
         from slprnet.pipeline.onnx_runner import OnnxRunner
 
         onnx_runner = OnnxRunner(path, intra_op_threads=threads, inter_op_threads=1)
         info = onnx_runner.model_info()
-        return PoseEstimator(onnx_runner, info, [catalog.get(n) for n in info.class_names], config)
+        return PoseEstimator(
+            onnx_runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads
+        )
     # Torch is only imported for checkpoints: evaluating the shipped ONNX model needs no torch.
     from slprnet.network.runner import TorchRunner
 
-    torch_runner = TorchRunner(path, threads=threads)
+    torch_runner = TorchRunner(path, threads=threads, sampler=sampler, num_samples=num_samples)
     meta = torch_runner.info
     info = ModelInfo(
         name=path.stem,
@@ -50,7 +70,9 @@ def load_estimator(
         k=int(meta["num_samples"]),
         config_hash=str(meta["config_hash"]),
     )
-    return PoseEstimator(torch_runner, info, [catalog.get(n) for n in info.class_names], config)
+    return PoseEstimator(
+        torch_runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads
+    )
 
 
 class SlprnetDetector:
@@ -70,6 +92,9 @@ class SlprnetDetector:
             "search_starts": icp.search_starts if self.options.icp else 0,
             "search_keep": icp.search_keep,
             "passes": self.estimator.config.passes,
+            # An ONNX model has the learned sampler fused in.
+            "sampler": str(getattr(self.estimator.runner, "sampler", "learned")),
+            "points": self.estimator.model_info.k,
         }
 
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:

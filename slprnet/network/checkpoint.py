@@ -24,6 +24,7 @@ Files are written to a temporary name and renamed, so a crash never leaves a hal
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import tempfile
 from dataclasses import dataclass, field
@@ -68,10 +69,42 @@ class Checkpoint:
     def num_classes(self) -> int:
         return len(self.class_names)
 
-    def build_model(self, device: torch.device | str = "cpu") -> SLPRNet:
-        """The model with these weights, in eval mode, on ``device``."""
-        model = SLPRNet(self.model_config, self.num_classes)
-        model.load_state_dict(self.model_state)
+    def build_model(
+        self,
+        device: torch.device | str = "cpu",
+        sampler: str | None = None,
+        num_samples: int | None = None,
+    ) -> SLPRNet:
+        """The model with these weights, in eval mode, on ``device``.
+
+        ``sampler`` and ``num_samples`` feed the trained pose network from another sampler or with another
+        ``K`` (the inference side of the sampling ablation): a classical sampler replaces the learned one,
+        whose weights are then left out. A learned sampler decodes exactly the ``K`` it was trained for.
+
+        Raises:
+            ValueError: a learned sampler asked for where the checkpoint has none, or at another ``K``.
+        """
+        config = self.model_config
+        overrides: dict[str, Any] = {}
+        if sampler is not None:
+            overrides["sampler"] = sampler
+        if num_samples is not None:
+            overrides["num_samples"] = int(num_samples)
+        if overrides:
+            config = dataclasses.replace(config, **overrides)
+        if config.sampler == "learned" and (
+            self.model_config.sampler != "learned" or config.num_samples != self.model_config.num_samples
+        ):
+            raise ValueError(
+                f"the learned sampler of this checkpoint decodes K = {self.model_config.num_samples} points "
+                f"(sampler {self.model_config.sampler!r}); asked for K = {config.num_samples}: train a "
+                "sampler of that size, or use fps, random or gs"
+            )
+        state = self.model_state
+        if config.sampler != "learned":
+            state = {k: v for k, v in state.items() if not k.startswith("sampler.")}
+        model = SLPRNet(config, self.num_classes)
+        model.load_state_dict(state)
         return model.to(device).eval()
 
     def to_dict(self) -> dict[str, Any]:

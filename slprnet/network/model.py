@@ -31,7 +31,13 @@ from slprnet.network.heads import ROTATIONS, PoseHeads
 from slprnet.network.matching import match_from_distance
 from slprnet.network.ops import gather_points, square_distance
 from slprnet.network.pointnet2 import PointNet2, PointNet2Config
-from slprnet.network.sampler import RESERVED_SAMPLERS, SAMPLERS, LearnedSampler, fps_sample, random_sample
+from slprnet.network.sampler import (
+    SAMPLERS,
+    LearnedSampler,
+    fps_sample,
+    geometric_sample,
+    random_sample,
+)
 
 POSE_INPUTS = ("straight_through", "generated", "matched")
 
@@ -43,7 +49,7 @@ class SLPRNetConfig:
     Attributes:
         num_points: ``N``, the input size the model is trained and exported for.
         num_samples: ``K`` (``k`` of the paper), the points the pose network sees.
-        sampler: ``'learned'`` | ``'fps'`` | ``'random'`` (``'gs'`` reserved).
+        sampler: ``'learned'`` | ``'fps'`` | ``'random'`` | ``'gs'``.
         rotation: ``'euler'`` (``R = Rx @ Ry @ Rz``) | ``'6d'``.
         pose_input: see the module docstring.
         task_grad_scale: scale of the pose-network gradient passed to the generated points.
@@ -69,10 +75,6 @@ class SLPRNetConfig:
     head_hidden: tuple[int, ...] = (128,)
 
     def __post_init__(self) -> None:
-        if self.sampler in RESERVED_SAMPLERS:
-            raise ValueError(
-                f"sampler {self.sampler!r} is reserved for the sampling ablation, not implemented yet"
-            )
         if self.sampler not in SAMPLERS:
             raise ValueError(f"sampler must be one of {SAMPLERS}, got {self.sampler!r}")
         if self.rotation not in ROTATIONS:
@@ -167,6 +169,8 @@ class SLPRNet(nn.Module):
         else:
             if self.config.sampler == "fps":
                 index = fps_sample(points, k)
+            elif self.config.sampler == "gs":
+                index = geometric_sample(points, k)
             else:
                 index = random_sample(points, k)
             pose_points = gather_points(points, index)

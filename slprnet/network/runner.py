@@ -28,16 +28,23 @@ class TorchRunner:
         checkpoint: a checkpoint path (or run directory), or a loaded :class:`Checkpoint`.
         device: ``'cpu'`` or ``'cuda'``.
         threads: torch intra-op threads (default: leave torch's setting).
+        sampler, num_samples: feed the pose network from another sampler or ``K`` (see
+            :meth:`Checkpoint.build_model`).
     """
 
     def __init__(
-        self, checkpoint: str | os.PathLike[str] | Checkpoint, device: str = "cpu", threads: int | None = None
+        self,
+        checkpoint: str | os.PathLike[str] | Checkpoint,
+        device: str = "cpu",
+        threads: int | None = None,
+        sampler: str | None = None,
+        num_samples: int | None = None,
     ) -> None:
         self.checkpoint = checkpoint if isinstance(checkpoint, Checkpoint) else load_checkpoint(checkpoint)
         if threads is not None:
             torch.set_num_threads(int(threads))
         self.device = torch.device(device)
-        self.model = self.checkpoint.build_model(self.device)
+        self.model = self.checkpoint.build_model(self.device, sampler, num_samples)
 
     @property
     def class_names(self) -> list[str]:
@@ -50,9 +57,14 @@ class TorchRunner:
         return self.checkpoint.model_config.num_points
 
     @property
+    def sampler(self) -> str:
+        """The sampler feeding the pose network (``learned``, ``fps``, ``random`` or ``gs``)."""
+        return self.model.config.sampler
+
+    @property
     def num_samples(self) -> int:
         """``K``, the per-point outputs per cloud."""
-        return self.checkpoint.model_config.num_samples
+        return self.model.config.num_samples
 
     @property
     def info(self) -> dict[str, Any]:

@@ -28,9 +28,12 @@ Sampler losses (Eq. 2-5), with distances squared in *normalised* units (divided 
 - ``L_sl = L_a + γ L_w + (η + σ|S|) L_s`` with ``|S| = k``. ``L_s`` shrinks like ``1/k`` as more
   points cover the cloud; the ``σ|S|`` factor keeps its weight against ``L_a`` independent of ``k``.
 
-Classical samplers: ``'fps'`` (farthest point sampling over the whole input) and ``'random'`` (uniform
-without replacement via ``topk`` of uniform noise). ``'gs'`` (geometric / curvature sampling of the
-paper's ablation) is reserved: register it in ``SAMPLERS`` when implemented.
+Classical samplers: ``'fps'`` (farthest point sampling over the whole input), ``'random'`` (uniform
+without replacement via ``topk`` of uniform noise) and ``'gs'``, the paper's geometry sampling (§2):
+the angle between a point's normal and its neighbours' normals approximates curvature, a threshold
+splits the cloud into geometry and flat regions, and each region is sampled at its own ratio
+(:func:`geometric_sample`). These three serve the sampling ablation (paper Table 5); they are not
+exported.
 """
 
 from __future__ import annotations
@@ -40,10 +43,9 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from slprnet.network.ops import farthest_point_sample, gather_points, square_distance
+from slprnet.network.ops import farthest_point_sample, gather_points, knn, square_distance
 
-SAMPLERS = ("learned", "fps", "random")
-RESERVED_SAMPLERS = ("gs",)
+SAMPLERS = ("learned", "fps", "random", "gs")
 
 
 def normalize_cloud(
@@ -216,3 +218,79 @@ def random_sample(points: torch.Tensor, k: int, generator: torch.Generator | Non
     """
     noise = torch.rand(points.shape[:2], device=points.device, generator=generator)
     return torch.topk(noise, k, dim=1).indices
+
+
+def normal_variation(points: torch.Tensor, neighbours: int = 16) -> torch.Tensor:
+    """The paper's curvature proxy: mean angle between a point's normal and its neighbours' normals.
+
+    Normals come from the smallest-eigenvalue direction of each point's neighbourhood covariance; their
+    sign is irrelevant (the angle uses ``|n_i . n_j|``).
+
+    Args:
+        points: ``[B, N, 3]`` with ``N > neighbours``.
+        neighbours: neighbourhood size for the normals and the angles.
+
+    Returns:
+        ``[B, N]`` angles in radians, in ``[0, pi / 2]``.
+    """
+    if points.dim() != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape [B, N, 3], got {tuple(points.shape)}")
+    if points.shape[1] <= neighbours:
+        raise ValueError(f"need more than {neighbours} points, got shape {tuple(points.shape)}")
+    _, idx = knn(points, points, neighbours)  # [B, N, n], the point itself first
+    hood = gather_points(points, idx.reshape(points.shape[0], -1)).reshape(*idx.shape, 3)
+    centred = hood - hood.mean(dim=2, keepdim=True)
+    cov = centred.transpose(2, 3) @ centred  # [B, N, 3, 3]
+    normals = torch.linalg.eigh(cov).eigenvectors[..., 0]  # eigenvalues ascend
+    around = gather_points(normals, idx.reshape(points.shape[0], -1)).reshape(*idx.shape, 3)
+    cos = (around * normals.unsqueeze(2)).sum(dim=-1).abs().clamp(max=1.0)
+    return torch.acos(cos[:, :, 1:]).mean(dim=2)
+
+
+def geometric_sample(
+    points: torch.Tensor,
+    k: int,
+    threshold_deg: float = 25.0,
+    geometry_share: float = 0.6,
+    neighbours: int = 16,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Geometry sampling (GS): ``k`` distinct indices, a fixed share of them from curved regions.
+
+    Points whose normal variation (:func:`normal_variation`) exceeds ``threshold_deg`` form the geometry
+    region; ``geometry_share * k`` indices are drawn uniformly from it (all of it when it is smaller) and
+    the rest uniformly from the flat region (topped up from the geometry region when that is too small).
+
+    The paper gives no threshold or ratios. On a hard test bin at N = 4096 (depth noise included) the
+    variation has median 18 and 66th percentile 24 degrees, so 25 degrees puts about a third of the points
+    (edges, rims, contacts between parts) in the geometry region.
+
+    Args:
+        points: ``[B, N, 3]``.
+        k: samples per cloud, ``<= N``.
+        threshold_deg: curvature threshold.
+        geometry_share: share of ``k`` drawn from the geometry region.
+        neighbours: neighbourhood of the curvature proxy.
+        generator: optional random generator.
+
+    Returns:
+        ``[B, k]`` int64.
+    """
+    if not 0 < k <= points.shape[1]:
+        raise ValueError(
+            f"k must be in 1..{points.shape[1]} for points of shape {tuple(points.shape)}, got {k}"
+        )
+    curved = normal_variation(points, neighbours) > torch.deg2rad(torch.tensor(float(threshold_deg)))
+    noise = torch.rand(points.shape[:2], device=points.device, generator=generator)
+    quota = round(geometry_share * k)
+    rows = []
+    for b in range(points.shape[0]):
+        # The quota from the geometry region at random; the rest from the flat region at random, topped up
+        # with unchosen geometry points when the flat region is too small.
+        geo = torch.nonzero(curved[b]).flatten()
+        geo = geo[torch.argsort(noise[b, geo])][:quota]
+        rest_score = noise[b] + (~curved[b]).to(noise.dtype)
+        rest_score[geo] = -1.0
+        rest = torch.topk(rest_score, k - len(geo)).indices
+        rows.append(torch.cat([geo, rest]))
+    return torch.stack(rows)

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from slprnet.pipeline.hypotheses import search_and_refine
+from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
     ClassSpec,
@@ -111,6 +112,8 @@ class PoseEstimator:
             sequence of ``ObjectSpec`` (each needs ``name``, ``diameter_m``, ``symmetry`` and
             ``load_mesh()``); extra objects are ignored.
         config: thresholds (defaults: :class:`PostprocessConfig`).
+        workers: threads that refine a frame's instances side by side (0: the CPUs this process may use;
+            see :mod:`~slprnet.pipeline.parallel`).
 
     Raises:
         ValueError: an object of a model class is missing.
@@ -122,6 +125,7 @@ class PoseEstimator:
         model_info: ModelInfo,
         objects: Mapping[str, ObjectSpec] | Sequence[ObjectSpec],
         config: PostprocessConfig | None = None,
+        workers: int = 0,
     ) -> None:
         self.runner = runner
         self.model_info = model_info
@@ -159,6 +163,7 @@ class PoseEstimator:
                 )
             )
         self.surfaces = SurfaceCache(self.config.icp.model_points, seed=0)
+        self.workers = WorkerPool(workers)
 
     # -- public API ---------------------------------------------------------------------------------
 
@@ -347,32 +352,35 @@ class PoseEstimator:
         icp: IcpConfig = self.config.icp
         if icp.search_starts > 0:
             return self._search(instances, scene)
-        refined = []
-        for inst in instances:
+
+        def refine_one(inst: Instance) -> Instance:
             spec = self.classes[inst.class_index - 1]
             surface = self.surfaces.get(self.objects[spec.name])
             R, t, refinement = refine_pose(
                 scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp
             )
-            refined.append(inst.replace(R=R, t=t, refinement=refinement))
-        return refined
+            return inst.replace(R=R, t=t, refinement=refinement)
+
+        return self.workers.map(refine_one, instances)
 
     def _search(self, instances: list[Instance], scene: SceneCloud) -> list[Instance]:
-        """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`); the score becomes the
-        share of the refined pose's visible side that the depth data confirms, and instances that
-        converged onto the same part merge."""
+        """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
+        on the worker threads; the score becomes the share of the refined pose's visible side that the
+        depth data confirms, and instances that converged onto the same part merge."""
         icp: IcpConfig = self.config.icp
-        found = []
-        for inst in instances:
+
+        def search_one(inst: Instance) -> Instance | None:
             spec = self.classes[inst.class_index - 1]
             surface = self.surfaces.get(self.objects[spec.name])
             result = search_and_refine(scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
             if result is None:
                 # Fewer scene points near it than ICP needs: no part can be there.
-                continue
+                return None
             R, t, refinement, support = result
             score = support.confirmed_fraction(icp.violation_weight)
-            found.append(inst.replace(R=R, t=t, refinement=refinement, score=score))
+            return inst.replace(R=R, t=t, refinement=refinement, score=score)
+
+        found = [inst for inst in self.workers.map(search_one, instances) if inst is not None]
         found.sort(key=lambda inst: -inst.score)
         diameters = {spec.index: spec.diameter_m for spec in self.classes}
         return suppress_duplicates(

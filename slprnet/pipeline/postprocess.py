@@ -55,8 +55,9 @@ from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
-from sklearn.cluster import MeanShift
 
 from slprnet.geometry.pose_distance import canonicalize_rotation
 from slprnet.geometry.rotations import geodesic_angle, project_to_rotation
@@ -140,23 +141,62 @@ def check_outputs(
     return out
 
 
-def cluster_centres(centres: np.ndarray, bandwidth: float) -> np.ndarray:
-    """Mean-shift cluster labels of predicted centres.
+def cluster_centres(
+    centres: np.ndarray, bandwidth: float, max_iter: int = 300, tol_factor: float = 1e-3
+) -> np.ndarray:
+    """Mean-shift cluster labels of predicted centres (flat kernel, seeds on a bandwidth grid).
+
+    The algorithm is scikit-learn's ``MeanShift(bin_seeding=True, min_bin_freq=1, cluster_all=False)``:
+    one seed per occupied bandwidth cell, each moved to the mean of the votes within ``bandwidth`` until it
+    stops, modes closer than ``bandwidth`` to a better-supported one dropped, every vote labelled with its
+    nearest mode. Written here, vectorised over all seeds, because scikit-learn runs one Python loop per
+    seed with input validation at each step: 1.4 s of a 12 s hard frame (three passes, ~24 parts) against
+    ~20 ms for the same modes here (tests check the labels agree with scikit-learn's).
 
     Args:
         centres: (M, 3) predicted object centres.
-        bandwidth: flat-kernel radius, metres.
+        bandwidth: flat-kernel radius, metres (> 0).
+        max_iter: mean-shift iterations at most.
+        tol_factor: a seed has converged when it moves less than this times ``bandwidth``.
 
     Returns:
-        (M,) int labels ``0..L-1``; ``-1`` for votes that no mode claimed (farther than ``bandwidth`` from
-        every mode).
+        (M,) int labels ``0..L-1``, modes ordered by decreasing support; ``-1`` for votes that no mode
+        claimed (farther than ``bandwidth`` from every mode).
     """
-    if len(centres) == 0:
+    x = np.asarray(centres, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"centres must have shape (M, 3), got {x.shape}")
+    if not bandwidth > 0:
+        raise ValueError(f"bandwidth must be positive, got {bandwidth}")
+    if len(x) == 0:
         return np.zeros(0, dtype=np.int64)
-    # bin_seeding starts one search per occupied bandwidth cell instead of one per vote: ~10x faster
-    # for the same modes. min_bin_freq=1 keeps small, isolated instances seeded.
-    ms = MeanShift(bandwidth=bandwidth, bin_seeding=True, min_bin_freq=1, cluster_all=False)
-    return ms.fit(centres).labels_.astype(np.int64)
+    votes = cKDTree(x)
+    seeds = np.unique(np.round(x / bandwidth), axis=0) * bandwidth
+    for _ in range(int(max_iter)):
+        # Pairs (seed, vote) within the bandwidth; the stored distances are not needed (zeros are kept).
+        pairs = cKDTree(seeds).sparse_distance_matrix(votes, bandwidth, output_type="coo_matrix")
+        member = coo_matrix((np.ones(pairs.nnz), (pairs.row, pairs.col)), shape=(len(seeds), len(x))).tocsr()
+        counts = np.asarray(member.sum(axis=1)).ravel()
+        alive = counts > 0
+        moved = np.where(alive[:, None], (member @ x) / np.maximum(counts, 1)[:, None], seeds)
+        shift = np.linalg.norm(moved - seeds, axis=1)
+        seeds = moved[alive]
+        if len(seeds) == 0:
+            return np.full(len(x), -1, dtype=np.int64)
+        if np.all(shift[alive] <= tol_factor * bandwidth):
+            break
+    support = votes.query_ball_point(seeds, bandwidth, return_length=True)
+    order = np.argsort(-support, kind="stable")
+    modes = seeds[order]
+    keep = np.ones(len(modes), dtype=bool)
+    mode_tree = cKDTree(modes)
+    for i in range(len(modes)):
+        if keep[i]:
+            near = np.asarray(mode_tree.query_ball_point(modes[i], bandwidth), dtype=np.int64)
+            keep[near[near != i]] = False
+    modes = modes[keep]
+    dist, label = cKDTree(modes).query(x)
+    return np.where(dist <= bandwidth, label, -1).astype(np.int64)
 
 
 def robust_translation(centres: np.ndarray) -> np.ndarray:

@@ -170,7 +170,8 @@ class SurfaceCache:
 
 
 class SceneCloud:
-    """Full-resolution scene points (camera frame) with a KD-tree built on first use."""
+    """Full-resolution scene points (camera frame) with a KD-tree built on first use (once, also when
+    several threads crop at the same time)."""
 
     def __init__(self, points: np.ndarray) -> None:
         pts = np.asarray(points, dtype=np.float64)
@@ -178,11 +179,13 @@ class SceneCloud:
             raise ValueError(f"scene points must have shape (M, 3), got {pts.shape}")
         self.points = pts
         self._tree: cKDTree | None = None
+        self._tree_lock = threading.Lock()
 
     def crop(self, centre: np.ndarray, radius: float) -> np.ndarray:
         """(P, 3) scene points within ``radius`` of ``centre`` (3,)."""
-        if self._tree is None:
-            self._tree = cKDTree(self.points)
+        with self._tree_lock:
+            if self._tree is None:
+                self._tree = cKDTree(self.points)
         idx = self._tree.query_ball_point(np.asarray(centre, dtype=np.float64), float(radius))
         return self.points[np.asarray(idx, dtype=np.int64)]
 

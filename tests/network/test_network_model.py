@@ -12,7 +12,7 @@ from slprnet.network.losses import LossConfig, slpr_losses
 from slprnet.network.model import SLPRNet, SLPRNetConfig
 from slprnet.network.ops import gather_points
 from slprnet.network.pointnet2 import PointNet2, PointNet2Config
-from slprnet.network.sampler import LearnedSampler
+from slprnet.network.sampler import LearnedSampler, geometric_sample, normal_variation
 from slprnet.network.symmetry import SymmetryTable
 
 torch.set_num_threads(1)
@@ -61,7 +61,7 @@ def _table() -> SymmetryTable:
     )
 
 
-@pytest.mark.parametrize("sampler", ["learned", "fps", "random"])
+@pytest.mark.parametrize("sampler", ["learned", "fps", "random", "gs"])
 @pytest.mark.parametrize("rotation", ["euler", "6d"])
 def test_eval_outputs_follow_the_contract(sampler: str, rotation: str) -> None:
     model = SLPRNet(dataclasses.replace(TINY, sampler=sampler, rotation=rotation), C).eval()
@@ -175,11 +175,31 @@ def test_config_round_trip_and_errors() -> None:
     assert SLPRNetConfig.from_dict(d) == TINY
     with pytest.raises(ValueError, match="unknown keys"):
         SLPRNetConfig.from_dict({**d, "num_sample": 3})
-    with pytest.raises(ValueError, match="reserved"):
-        dataclasses.replace(TINY, sampler="gs")
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        dataclasses.replace(TINY, sampler="curvature")
     with pytest.raises(ValueError, match="rotation"):
         dataclasses.replace(TINY, rotation="quaternion")
     with pytest.raises(ValueError, match="first PointNet"):
         dataclasses.replace(TINY, num_samples=16)
     with pytest.raises(ValueError, match=r"\[B,N,3\]"):
         SLPRNet(TINY, C)(torch.zeros(2, 256))
+
+
+def test_geometry_sampling_prefers_curved_regions() -> None:
+    # A flat floor with a ridge (two planes meeting at 90 degrees) across its middle.
+    rng = np.random.default_rng(0)
+    floor = np.c_[rng.uniform(-1, 1, (600, 2)), np.zeros(600)]
+    u, v = rng.uniform(0, 0.3, 200), rng.uniform(-1, 1, 200)
+    ridge = np.r_[np.c_[u, v, 0.3 - u], np.c_[-u, v, 0.3 - u]]
+    pts = torch.tensor(np.r_[floor, ridge][None], dtype=torch.float32)
+    variation = torch.rad2deg(normal_variation(pts, neighbours=12))[0].numpy()
+    assert float(np.median(variation[:600][np.abs(floor[:, 0]) > 0.5])) < 5.0  # far from the ridge
+    assert float(np.median(variation[600:][np.r_[u, u] < 0.03])) > 20.0  # along the crest
+    curved = variation > 25.0
+    idx = geometric_sample(pts, 100, threshold_deg=25.0, geometry_share=0.6, neighbours=12)[0]
+    assert len(set(idx.tolist())) == 100
+    assert int(curved[idx.numpy()].sum()) == min(60, int(curved.sum()))
+    with pytest.raises(ValueError, match=r"\[B, N, 3\]"):
+        normal_variation(torch.zeros(10, 3))
+    with pytest.raises(ValueError, match="k must be in"):
+        geometric_sample(pts, 0)

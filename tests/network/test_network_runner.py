@@ -121,3 +121,23 @@ def test_checkpoint_of_other_architecture_fails_to_build(tmp_path: Path) -> None
     save_checkpoint(ck, tmp_path / "x.pt")
     with pytest.raises(RuntimeError, match="size mismatch"):
         load_checkpoint(tmp_path / "x.pt").build_model()
+
+
+def test_runner_feeds_the_pose_network_from_another_sampler(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = SLPRNet(TINY, 2).eval()
+    path = tmp_path / "best.pt"
+    save_checkpoint(_checkpoint(model), path)
+    pts = np.random.default_rng(0).uniform(-0.1, 0.1, (1, TINY.num_points, 3)).astype(np.float32)
+    for sampler, k in (("fps", 48), ("random", 16), ("gs", 32)):
+        runner = TorchRunner(path, sampler=sampler, num_samples=k)
+        assert runner.sampler == sampler and runner.num_samples == k and runner.model.sampler is None
+        out = runner(pts)
+        assert out["sample_index"].shape == (1, k) and len(set(out["sample_index"][0].tolist())) == k
+        # The pose network's weights are the checkpoint's, whatever feeds it.
+        for key, value in runner.model.state_dict().items():
+            assert torch.equal(value, model.state_dict()[key]), key
+    with pytest.raises(ValueError, match="decodes K = 32"):
+        TorchRunner(path, sampler="learned", num_samples=64)
+    with pytest.raises(ValueError, match="num_samples <= num_points"):
+        TorchRunner(path, sampler="fps", num_samples=TINY.num_points + 1)

@@ -11,7 +11,13 @@ from slprnet.geometry.rotations import (
     random_rotations,
 )
 from slprnet.geometry.symmetry import parse_symmetry
-from slprnet.pipeline.postprocess import ClassSpec, average_rotation, check_outputs, postprocess
+from slprnet.pipeline.postprocess import (
+    ClassSpec,
+    average_rotation,
+    check_outputs,
+    cluster_centres,
+    postprocess,
+)
 from slprnet.pipeline.types import PostprocessConfig
 
 DIAM = 0.1
@@ -213,3 +219,35 @@ def test_output_shape_errors_name_the_key() -> None:
         check_outputs(dict(outputs, sample_index=outputs["sample_index"] + 1000), len(points), 1)
     with pytest.raises(ValueError, match=r"lack \['visibility'\]"):
         check_outputs({k: v for k, v in outputs.items() if k != "visibility"}, len(points), 1)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_mean_shift_agrees_with_scikit_learn(seed: int) -> None:
+    # scikit-learn's MeanShift is the reference implementation of the algorithm cluster_centres vectorises.
+    from sklearn.cluster import MeanShift
+    from sklearn.metrics import adjusted_rand_score
+
+    rng = np.random.default_rng(seed)
+    modes = rng.random((20, 3)) * 0.5
+    x = np.concatenate(
+        [m + rng.normal(0, 0.006, (int(rng.integers(5, 150)), 3)) for m in modes]
+        + [rng.random((80, 3)) * 0.5]
+    )
+    bandwidth = 0.025
+    ours = cluster_centres(x, bandwidth)
+    ref = MeanShift(bandwidth=bandwidth, bin_seeding=True, min_bin_freq=1, cluster_all=False).fit(x).labels_
+    assert ours.max() == ref.max()
+    assert np.count_nonzero(ours == -1) == pytest.approx(np.count_nonzero(ref == -1), abs=3)
+    assert adjusted_rand_score(ref, ours) > 0.99
+    # Modes come ordered by support: label 0 is the largest cluster.
+    sizes = np.bincount(ours[ours >= 0])
+    assert sizes[0] == sizes.max()
+
+
+def test_mean_shift_edge_cases() -> None:
+    assert cluster_centres(np.zeros((0, 3)), 0.01).shape == (0,)
+    assert list(cluster_centres(np.zeros((5, 3)), 0.01)) == [0] * 5
+    with pytest.raises(ValueError, match=r"\(M, 3\).*\(4, 2\)"):
+        cluster_centres(np.zeros((4, 2)), 0.01)
+    with pytest.raises(ValueError, match="bandwidth"):
+        cluster_centres(np.zeros((4, 3)), 0.0)

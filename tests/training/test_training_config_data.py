@@ -52,8 +52,8 @@ def test_config_errors(tmp_path: Path) -> None:
     bad.write_text(json.dumps({"train": {"batch_size": 1}}))
     with pytest.raises(ValueError, match="batch_size must be >= 2"):
         load_config(bad)
-    bad.write_text(json.dumps({"model": {"sampler": "gs"}}))
-    with pytest.raises(ValueError, match="reserved"):
+    bad.write_text(json.dumps({"model": {"sampler": "curvature"}}))
+    with pytest.raises(ValueError, match="sampler must be one of"):
         load_config(bad)
 
 
