@@ -56,6 +56,9 @@ class Settings(BaseSettings):
             accurate once a model regresses rotations well).
         pose_workers: threads that refine one frame's instances side by side, shared by all requests
             (default: the CPUs this process may use).
+        pose_alternative_class_prob: also search an instance as each other class this probable near it
+            (1 turns it off: faster, and right for single-class bins; requests naming their classes get
+            the same effect).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
     """
 
@@ -81,6 +84,9 @@ class Settings(BaseSettings):
     shutdown_grace_s: float = Field(default=30.0, ge=0)
     pose_search_starts: int = Field(default=IcpConfig().search_starts, ge=0)
     pose_workers: int = Field(default_factory=available_cpus, ge=1)
+    pose_alternative_class_prob: float = Field(
+        default=PostprocessConfig().alternative_class_prob, ge=0.0, le=1.0
+    )
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
 
     @field_validator("log_level", mode="before")

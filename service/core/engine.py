@@ -155,7 +155,9 @@ class InferenceEngine:
             )
         try:
             config = PostprocessConfig(
-                passes=settings.pose_passes, icp=IcpConfig(search_starts=settings.pose_search_starts)
+                passes=settings.pose_passes,
+                alternative_class_prob=settings.pose_alternative_class_prob,
+                icp=IcpConfig(search_starts=settings.pose_search_starts),
             )
             estimator = PoseEstimator(
                 runner,
@@ -432,3 +434,4 @@ class InferenceEngine:
         self.begin_shutdown()
         self._closed = True
         self._executor.shutdown(wait=True)
+        self.estimator.workers.close()

@@ -26,6 +26,7 @@ from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
     ClassSpec,
+    alternative_classes,
     check_outputs,
     postprocess,
     suppress_duplicates,
@@ -250,8 +251,11 @@ class PoseEstimator:
             )
             t_post = _ms(start)
             start = time.perf_counter()
+            alternatives = (
+                alternative_classes(votes, instances, self.classes, self.config, keep) if searched else None
+            )
             if o.icp and instances:
-                instances = self._refine(instances, SceneCloud(p.full))
+                instances = self._refine(instances, SceneCloud(p.full), alternatives)
             if searched:
                 threshold = self.config.min_score if o.min_score is None else o.min_score
                 instances = [inst for inst in instances if inst.score >= threshold]
@@ -348,10 +352,15 @@ class PoseEstimator:
             per_cloud.append(element)
         return per_cloud
 
-    def _refine(self, instances: list[Instance], scene: SceneCloud) -> list[Instance]:
+    def _refine(
+        self,
+        instances: list[Instance],
+        scene: SceneCloud,
+        alternatives: Sequence[tuple[int, ...]] | None = None,
+    ) -> list[Instance]:
         icp: IcpConfig = self.config.icp
         if icp.search_starts > 0:
-            return self._search(instances, scene)
+            return self._search(instances, scene, alternatives)
 
         def refine_one(inst: Instance) -> Instance:
             spec = self.classes[inst.class_index - 1]
@@ -363,24 +372,55 @@ class PoseEstimator:
 
         return self.workers.map(refine_one, instances)
 
-    def _search(self, instances: list[Instance], scene: SceneCloud) -> list[Instance]:
+    def _search(
+        self,
+        instances: list[Instance],
+        scene: SceneCloud,
+        alternatives: Sequence[tuple[int, ...]] | None = None,
+    ) -> list[Instance]:
         """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
         on the worker threads; the score becomes the share of the refined pose's visible side that the
-        depth data confirms, and instances that converged onto the same part merge."""
+        depth data confirms, and instances that converged onto the same part merge.
+
+        An instance with alternative classes is searched as each of them too and keeps the class whose
+        fit explains the most observed surface (confirmed area less weighted violations): the share of a
+        part that is confirmed would favour a small object fitted into a large part's face.
+        """
         icp: IcpConfig = self.config.icp
+        alts = list(alternatives) if alternatives is not None else [() for _ in instances]
 
-        def search_one(inst: Instance) -> Instance | None:
-            spec = self.classes[inst.class_index - 1]
-            surface = self.surfaces.get(self.objects[spec.name])
-            result = search_and_refine(scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
-            if result is None:
-                # Fewer scene points near it than ICP needs: no part can be there.
-                return None
-            R, t, refinement, support = result
-            score = support.confirmed_fraction(icp.violation_weight)
-            return inst.replace(R=R, t=t, refinement=refinement, score=score)
+        def search_one(job: tuple[Instance, tuple[int, ...]]) -> Instance | None:
+            inst, others = job
+            best: Instance | None = None
+            best_area = -np.inf
+            for index in (inst.class_index, *others):
+                spec = self.classes[index - 1]
+                surface = self.surfaces.get(self.objects[spec.name])
+                result = search_and_refine(
+                    scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp
+                )
+                if result is None:
+                    # Fewer scene points near it than ICP needs: no part can be there.
+                    continue
+                R, t, refinement, support = result
+                area = (
+                    support.inliers - icp.violation_weight * support.violations
+                ) * surface.area_per_sample_m2
+                if area > best_area:
+                    best_area = area
+                    best = inst.replace(
+                        class_name=spec.name,
+                        class_index=spec.index,
+                        R=R,
+                        t=t,
+                        refinement=refinement,
+                        score=support.confirmed_fraction(icp.violation_weight),
+                    )
+            return best
 
-        found = [inst for inst in self.workers.map(search_one, instances) if inst is not None]
+        found = [
+            inst for inst in self.workers.map(search_one, list(zip(instances, alts, strict=True))) if inst
+        ]
         found.sort(key=lambda inst: -inst.score)
         diameters = {spec.index: spec.diameter_m for spec in self.classes}
         return suppress_duplicates(

@@ -375,3 +375,63 @@ def postprocess(
     instances = [inst for inst in instances if inst.score >= threshold]
     cap = config.max_instances if max_instances is None else min(max_instances, config.max_instances)
     return instances[:cap]
+
+
+def alternative_classes(
+    outputs: Mapping[str, np.ndarray],
+    instances: Sequence[Instance],
+    classes: Sequence[ClassSpec],
+    config: PostprocessConfig,
+    class_filter: Collection[int] | None = None,
+) -> list[tuple[int, ...]]:
+    """Other classes each instance may be, by the network's class probabilities near its centre.
+
+    The votes (visible enough, see :func:`postprocess`) whose predicted centre lies within the mean-shift
+    bandwidth of the instance's centre are the ones that could have formed it, whatever class they were
+    labelled; their softmax probabilities over the object classes (background left out, renormalised) are
+    averaged, and every other class reaching ``config.alternative_class_prob`` is returned.
+
+    Args:
+        outputs: one cloud's model outputs: ``class_logits (K, C+1)``, ``center (K, 3)``,
+            ``visibility (K,)``.
+        instances: the cloud's instances.
+        classes: one :class:`ClassSpec` per class, indices 1..C.
+        config: thresholds.
+        class_filter: optional class indices allowed.
+
+    Returns:
+        Per instance, alternative class indices, most probable first (often empty).
+    """
+    logits = np.asarray(outputs["class_logits"], dtype=np.float64)
+    centres = np.asarray(outputs["center"], dtype=np.float64)
+    if logits.ndim != 2 or logits.shape[1] != len(classes) + 1 or centres.shape != (len(logits), 3):
+        raise ValueError(
+            f"class_logits must be (K, {len(classes) + 1}) and center (K, 3), got {logits.shape} and "
+            f"{centres.shape}"
+        )
+    if config.alternative_class_prob >= 1.0 or not instances:
+        return [() for _ in instances]
+    usable = np.asarray(outputs["visibility"], dtype=np.float64) >= config.min_visibility
+    shifted = np.exp(logits - logits.max(axis=1, keepdims=True))
+    objects = shifted[:, 1:] / shifted[:, 1:].sum(axis=1, keepdims=True)
+    diameters = {spec.index: spec.diameter_m for spec in classes}
+    found: list[tuple[int, ...]] = []
+    for inst in instances:
+        near = usable & (
+            np.linalg.norm(centres - inst.t, axis=1) <= config.bandwidth_factor * diameters[inst.class_index]
+        )
+        if not np.any(near):
+            found.append(())
+            continue
+        prob = objects[near].mean(axis=0)
+        order = np.argsort(-prob, kind="stable")
+        found.append(
+            tuple(
+                int(c + 1)
+                for c in order
+                if c + 1 != inst.class_index
+                and prob[c] >= config.alternative_class_prob
+                and (class_filter is None or c + 1 in class_filter)
+            )
+        )
+    return found

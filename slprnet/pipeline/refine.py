@@ -88,6 +88,12 @@ class ModelSurface:
                 f"{self.normals.shape}"
             )
         self._mesh = mesh
+        # Area each sample stands for: comparing fits of different objects by explained surface needs it.
+        self.area_per_sample_m2 = (
+            float(mesh.area) / len(self.points)
+            if mesh is not None and len(self.points)
+            else 1.0 / max(len(self.points), 1)
+        )
         self._raycaster: o3d.t.geometry.RaycastingScene | None = None
         self._mesh_arrays: tuple[np.ndarray, np.ndarray] | None = None
         self._lock = threading.Lock()

@@ -182,7 +182,10 @@ class IcpConfig:
             rotation is always tried too. 0 refines the network's pose only.
         search_samples: model samples used by the search (every ``model_points // search_samples``-th).
         search_distance_factors, search_iterations: rounds of point-to-point ICP (correspondence distance
-            per round, iterations per pose): all starts in the first round, survivors in the next.
+            per round, iterations per pose): all starts in the first round, survivors in the next. Open3D
+            stops a converged ICP early, so the cap only spends time on poses still moving: 100 lifts the
+            v0.2 model's AP from 0.557 (15) to 0.632 at about the same time per bin, 200 changes nothing
+            (first 10 test_single bins, one pass; ``benchmarks/model/sweep_search.py``).
         search_survivors: poses that go on to the next round after each round but the last (one entry
             fewer than ``search_distance_factors``; the last round keeps ``search_keep``).
         search_crop_factor: scene points within this radius of the network's centre are searched (0.8:
@@ -212,7 +215,7 @@ class IcpConfig:
     search_samples: int = 400
     search_distance_factors: tuple[float, ...] = (0.25, 0.1)
     search_survivors: tuple[int, ...] = (12,)
-    search_iterations: int = 15
+    search_iterations: int = 100
     search_crop_factor: float = 0.8
     search_voxel_factor: float = 0.02
     search_keep: int = 3
@@ -271,6 +274,15 @@ class PostprocessConfig:
             sparsely sampled part may get too few votes in one pass (measured with v0.1 on 10 hard bins:
             mean AP 0.52 with 1 pass, 0.60 with 3, 0.56 with 5 — noise is about 0.03 at 10 bins).
         min_points: fewest points a cloud must keep after cleaning.
+        alternative_class_prob: with the pose search on, an instance is also searched as every other
+            class whose mean probability among the votes near its centre reaches this, and it keeps the
+            class whose fit explains the most observed surface (the network confuses classes in mixed
+            bins; a part searched with the wrong model is lost). 1 or more turns it off; a request's class
+            filter limits it. Measured on the first 10 hard bins, 3 passes (``benchmarks/model/
+            sweep_search.py``): test_mixed AP 0.261 off, 0.285 at 0.25, 0.340 at 0.15, 0.369 at 0.10,
+            0.473 at 0.05 (5.6 -> 15.8 s per bin); test_single 0.690 off, 0.668 at 0.05 (5.3 -> 11.6 s):
+            single-class bins lose a little and pay twice the time, so a cell that knows its bin's part
+            should pass it as the class filter.
         icp: :class:`IcpConfig`.
     """
 
@@ -286,6 +298,7 @@ class PostprocessConfig:
     resample_seed: int = 0
     passes: int = 3
     min_points: int = 32
+    alternative_class_prob: float = 0.05
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:

@@ -29,7 +29,8 @@ class OracleRunner:
     ``rotation_off_deg`` every rotation is turned that far about the camera's x axis, like a network that
     places parts well but has not learned their rotations."""
 
-    def __init__(self, points, labels, truth, num_classes, seed=0, rotation_off_deg=0.0):
+    def __init__(self, points, labels, truth, num_classes, seed=0, rotation_off_deg=0.0, mislabel=None):
+        self.mislabel = mislabel  # (true class, class it is mostly called), like a confused network
         self.turn = axis_angle_to_matrix(np.array([np.deg2rad(rotation_off_deg), 0.0, 0.0]))
         self.tree = cKDTree(points)
         self.labels = labels
@@ -54,6 +55,8 @@ class OracleRunner:
             for i, (cls, R, t) in enumerate(self.truth):
                 m = inst == i
                 logits[m, cls] = 5.0
+                if self.mislabel is not None and cls == self.mislabel[0]:
+                    logits[m, cls], logits[m, self.mislabel[1]] = 4.0, 5.0
                 center[m] = t + self.rng.normal(0, 0.002, (m.sum(), 3))
                 axes = self.rng.normal(size=(m.sum(), 3))
                 axes *= np.deg2rad(3.0) / np.linalg.norm(axes, axis=1, keepdims=True)
@@ -87,10 +90,15 @@ def scene(catalog):
     return frame, truth, info, {"bunny": bunny, "duck": duck}
 
 
-def make(scene, rotation_off_deg=0.0, **config):
+def make(scene, rotation_off_deg=0.0, mislabel=None, **config):
     frame, truth, info, objects = scene
     runner = OracleRunner(
-        frame.points, frame.point_labels, truth, info.num_classes, rotation_off_deg=rotation_off_deg
+        frame.points,
+        frame.point_labels,
+        truth,
+        info.num_classes,
+        rotation_off_deg=rotation_off_deg,
+        mislabel=mislabel,
     )
     return PoseEstimator(runner, info, objects, PostprocessConfig(**config)), runner
 
@@ -194,6 +202,25 @@ def test_pose_search_recovers_rotations_the_network_got_wrong(scene) -> None:
     assert len(strict) == 3 and all(i.score >= 0.7 for i in strict)
     best = est.estimate(pts, EstimateOptions(max_instances=1)).instances
     assert len(best) == 1 and best[0].score == max(i.score for i in result.instances)
+
+
+def test_search_tries_the_classes_the_network_hesitated_between(scene) -> None:
+    """The duck's votes say bunny (p ~ 0.73) over duck (~ 0.27): searched only as a bunny, the duck is
+    lost; searched as every class the votes near it allow, it comes back as a duck in its true pose."""
+    pts = scene[0].points
+    _, truth, _, _ = scene
+    duck_t = truth[1][2]
+    off, _ = make(scene, mislabel=(2, 1), alternative_class_prob=1.0)
+    near = [i for i in off.estimate(pts).instances if np.linalg.norm(i.t - duck_t) < 0.02]
+    assert all(i.class_name == "bunny" for i in near)
+    est, _ = make(scene, mislabel=(2, 1))
+    found = est.estimate(pts).instances
+    assert sorted(i.class_name for i in found) == ["bunny", "bunny", "duck"]
+    for inst, dt, dr, cls in match(found, truth):
+        assert inst.class_index == cls and dt < 1e-3 and dr < 1.0, (inst.class_name, dt, dr)
+    # A class filter limits the alternatives: asked for bunnies only, no duck appears.
+    only = est.estimate(pts, EstimateOptions(classes=("bunny",))).instances
+    assert only and all(i.class_name == "bunny" for i in only)
 
 
 def test_passes_merge_votes_in_one_network_call(scene) -> None:

@@ -251,3 +251,34 @@ def test_mean_shift_edge_cases() -> None:
         cluster_centres(np.zeros((4, 2)), 0.01)
     with pytest.raises(ValueError, match="bandwidth"):
         cluster_centres(np.zeros((4, 3)), 0.0)
+
+
+def test_alternative_classes_from_the_votes_near_an_instance() -> None:
+    from slprnet.pipeline.postprocess import alternative_classes
+    from slprnet.pipeline.types import Instance
+
+    specs = [ClassSpec(i, f"c{i}", parse_symmetry("none"), DIAM) for i in (1, 2, 3)]
+    centre = np.array([0.0, 0.0, 0.5])
+    k = 40
+    logits = np.full((k, 4), -10.0)
+    logits[:, 1] = np.log(0.6)  # near the instance: class 1 0.6, class 2 0.3, class 3 0.1
+    logits[:, 2] = np.log(0.3)
+    logits[:, 3] = np.log(0.1)
+    outputs = {
+        "class_logits": logits,
+        "center": np.r_[np.tile(centre, (30, 1)), np.tile(centre + 1.0, (10, 1))],  # 10 votes far away
+        "visibility": np.ones(k),
+    }
+    inst = Instance(
+        class_name="c1", class_index=1, R=np.eye(3), t=centre, score=1.0, visibility=1.0, support=30
+    )
+    far = inst.replace(t=centre + 5.0)
+    config = PostprocessConfig(alternative_class_prob=0.2)
+    assert alternative_classes(outputs, [inst, far], specs, config) == [(2,), ()]
+    assert alternative_classes(outputs, [inst], specs, PostprocessConfig(alternative_class_prob=0.05)) == [
+        (2, 3)
+    ]
+    assert alternative_classes(outputs, [inst], specs, config, class_filter={1, 3}) == [()]
+    assert alternative_classes(outputs, [inst], specs, PostprocessConfig(alternative_class_prob=1.0)) == [()]
+    with pytest.raises(ValueError, match=r"class_logits must be \(K, 4\)"):
+        alternative_classes({**outputs, "class_logits": logits[:, :3]}, [inst], specs, config)
