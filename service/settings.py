@@ -75,7 +75,7 @@ class Settings(BaseSettings):
     max_points: int = Field(default=2_000_000, ge=1)
     max_concurrent: int = Field(default_factory=available_cpus, ge=1)
     max_queue: int = Field(default=8, ge=0)
-    request_timeout_s: float = Field(default=30.0, gt=0)
+    request_timeout_s: float = Field(default=120.0, gt=0)
     retry_after_s: int = Field(default=1, ge=1)
     api_key: SecretStr | None = None
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"

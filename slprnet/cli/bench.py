@@ -293,7 +293,9 @@ def _bench(args: argparse.Namespace) -> int:
         results["grpc_latency_ms"] = _latency(clients.grpc_unary, args.requests, args.warmup, "gRPC latency")
         one = _throughput(clients.http, 1, args.requests)
         many = _throughput(clients.http, args.concurrency, max(1, args.requests // 2))
-        results["throughput"] = {"one_client": one, "concurrent": many, "speedup": many["rps"] / one["rps"]}
+        # No speedup to report when every single-client request failed (they are counted as errors).
+        speedup = many["rps"] / one["rps"] if one["rps"] > 0 else None
+        results["throughput"] = {"one_client": one, "concurrent": many, "speedup": speedup}
         results["stream"] = _stream(clients, args.stream_fps, args.stream_seconds)
     finally:
         clients.channel.close()
@@ -310,9 +312,10 @@ def _bench(args: argparse.Namespace) -> int:
             f"({lat['requests']} requests, {lat['errors']} errors, {lat['detections']} detections)"
         )
     errors = t["one_client"]["errors"] + t["concurrent"]["errors"]
+    speedup = "one client failed: no speedup" if t["speedup"] is None else f"x{t['speedup']:.2f}"
     print(
         f"throughput: 1 client {t['one_client']['rps']:.2f} req/s, {args.concurrency} clients "
-        f"{t['concurrent']['rps']:.2f} req/s (x{t['speedup']:.2f}), errors {errors}"
+        f"{t['concurrent']['rps']:.2f} req/s ({speedup}), errors {errors}"
     )
     print(
         f"stream: offered {s['offered_fps']:g} fps, answered {s['answered_fps']:.2f} fps, "

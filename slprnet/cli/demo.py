@@ -104,7 +104,7 @@ def _run(args: argparse.Namespace, url: str) -> dict[str, Any]:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     try:
-        with PoseClient(url, api_key=args.api_key, timeout=60.0) as client:
+        with PoseClient(url, api_key=args.api_key, timeout=180.0) as client:
             health = client.health()
             if not health.live:
                 raise CliError(f"cannot reach the pose service at {url}: {health.detail}")

@@ -91,6 +91,8 @@ class SlprnetDetector:
             "icp_method": icp.method,
             "search_starts": icp.search_starts if self.options.icp else 0,
             "search_keep": icp.search_keep,
+            "search_iterations": icp.search_iterations,
+            "alternative_class_prob": self.estimator.config.alternative_class_prob,
             "passes": self.estimator.config.passes,
             # An ONNX model has the learned sampler fused in.
             "sampler": str(getattr(self.estimator.runner, "sampler", "learned")),

@@ -18,7 +18,8 @@ with or without camera intrinsics.
 
 Measured with the shipped v0.2 model on the first 20 hard test_single bins (``slprnet eval``, see
 benchmarks/model/README.md): mean Siléane AP 0.028 refining the network's poses alone, 0.560 with the search
-(one pass), 0.614 with three passes; 1.2 / 4.8 / 7.0 s per bin on 2 cores. After the search, an instance's
+(one pass), 0.614 with three passes; 1.2 / 4.8 / 7.0 s per bin on 2 cores (15 ICP iterations per start; 100
+lifted the three-pass figure to 0.671). After the search, an instance's
 score is the share of its visible side the depth confirms (:meth:`DepthSupport.confirmed_fraction`): median
 0.81 for correct poses, 0.05 for wrong ones (benchmarks/model/failure_analysis.py), which is what request
 score thresholds act on.

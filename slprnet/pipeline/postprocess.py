@@ -432,6 +432,6 @@ def alternative_classes(
                 if c + 1 != inst.class_index
                 and prob[c] >= config.alternative_class_prob
                 and (class_filter is None or c + 1 in class_filter)
-            )
+            )[: config.max_alternative_classes]
         )
     return found

@@ -283,6 +283,8 @@ class PostprocessConfig:
             0.473 at 0.05 (5.6 -> 15.8 s per bin); test_single 0.690 off, 0.668 at 0.05 (5.3 -> 11.6 s):
             single-class bins lose a little and pay twice the time, so a cell that knows its bin's part
             should pass it as the class filter.
+        max_alternative_classes: at most this many alternatives per instance, most probable first
+            (mixed, same bins: 1 -> AP 0.362 at 11.4 s per bin, 2 -> 0.405 at 13.9 s, 4 -> 0.473 at 15.8 s).
         icp: :class:`IcpConfig`.
     """
 
@@ -299,6 +301,7 @@ class PostprocessConfig:
     passes: int = 3
     min_points: int = 32
     alternative_class_prob: float = 0.05
+    max_alternative_classes: int = 4
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
