@@ -184,13 +184,21 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
     rc, _ = _run([*base, "--out", str(tmp_path / "r"), "--search-starts", "0", "--passes", "1"])
     assert rc == 0
     report = json.loads((tmp_path / "r" / "report.json").read_text())
-    assert report["method_params"] == {
+    params = report["method_params"]
+    assert isinstance(params.pop("points"), int)  # the exported model's K
+    assert params == {
         "icp": True,
         "icp_method": "generalized",
         "search_starts": 0,
         "search_keep": 3,
+        "search_iterations": 100,
+        "alternative_class_prob": 0.05,
         "passes": 1,
+        "sampler": "learned",
     }
+    # The ONNX graph has its sampler fused in: asking for another one is a clear error, not a crash.
+    assert main([*base, "--out", str(tmp_path / "bad"), "--sampler", "fps"]) != 0
+    assert "has its sampler fused in" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "bad"), "--search-starts", "-1"]) != 0
     assert "--search-starts must be >= 0" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "bad"), "--passes", "0"]) != 0

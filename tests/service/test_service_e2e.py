@@ -203,7 +203,11 @@ def test_grpc_stream_of_30_frames_matches_ground_truth(model_server, scenes, cat
             intrinsics=k,
             depth_scale=float(s["depth_scale"]),
         )
-        frames.append(pb.EstimatePosesRequest(depth=depth, frame_id=f"frame-{i:02d}"))
+        # A cell streaming from a single-class bin names its part (which also skips the search of
+        # alternative classes; the unary and HTTP tests above run without a class filter).
+        part = s["class_names"][int(s["inst_class"][0]) - 1]
+        options = pb.EstimateOptions(classes=[part])
+        frames.append(pb.EstimatePosesRequest(depth=depth, options=options, frame_id=f"frame-{i:02d}"))
     answered: queue.Queue = queue.Queue()
 
     def requests():
