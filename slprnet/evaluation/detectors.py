@@ -13,7 +13,13 @@ from pathlib import Path
 
 from slprnet.evaluation.runner import Detection
 from slprnet.objects.catalog import load_catalog
-from slprnet.pipeline.estimator import EstimateOptions, ModelInfo, PoseEstimator, PostprocessConfig
+from slprnet.pipeline.estimator import (
+    EstimateOptions,
+    ModelInfo,
+    PoseEstimator,
+    PostprocessConfig,
+    Runner,
+)
 from slprnet.scenes.shard import Scene
 
 
@@ -42,7 +48,7 @@ def load_estimator(
     path = Path(model)
     if not path.exists():
         raise FileNotFoundError(f"model not found: {path}")
-    catalog = load_catalog()
+    runner: Runner
     if path.suffix == ".onnx":
         if sampler is not None or num_samples is not None:
             raise ValueError(
@@ -52,27 +58,25 @@ def load_estimator(
         from slprnet.pipeline.onnx_runner import OnnxRunner
 
         onnx_runner = OnnxRunner(path, intra_op_threads=threads, inter_op_threads=1)
-        info = onnx_runner.model_info()
-        return PoseEstimator(
-            onnx_runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads
-        )
-    # Torch is only imported for checkpoints: evaluating the shipped ONNX model needs no torch.
-    from slprnet.network.runner import TorchRunner
+        runner, info = onnx_runner, onnx_runner.model_info()
+    else:
+        # Torch is only imported for checkpoints: evaluating the shipped ONNX model needs no torch.
+        from slprnet.network.runner import TorchRunner
 
-    torch_runner = TorchRunner(path, threads=threads, sampler=sampler, num_samples=num_samples)
-    meta = torch_runner.info
-    info = ModelInfo(
-        name=path.stem,
-        version="checkpoint",
-        class_names=tuple(meta["class_names"]),
-        symmetries=tuple(meta["symmetries"]),
-        n_points=int(meta["num_points"]),
-        k=int(meta["num_samples"]),
-        config_hash=str(meta["config_hash"]),
-    )
-    return PoseEstimator(
-        torch_runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads
-    )
+        torch_runner = TorchRunner(path, threads=threads, sampler=sampler, num_samples=num_samples)
+        meta = torch_runner.info
+        runner = torch_runner
+        info = ModelInfo(
+            name=path.stem,
+            version="checkpoint",
+            class_names=tuple(meta["class_names"]),
+            symmetries=tuple(meta["symmetries"]),
+            n_points=int(meta["num_points"]),
+            k=int(meta["num_samples"]),
+            config_hash=str(meta["config_hash"]),
+        )
+    catalog = load_catalog()
+    return PoseEstimator(runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads)
 
 
 class SlprnetDetector:

@@ -29,6 +29,7 @@ from slprnet.pipeline.postprocess import (
     alternative_classes,
     check_outputs,
     postprocess,
+    select_instances,
     suppress_duplicates,
 )
 from slprnet.pipeline.preprocess import (
@@ -257,11 +258,7 @@ class PoseEstimator:
             if o.icp and instances:
                 instances = self._refine(instances, SceneCloud(p.full), alternatives)
             if searched:
-                threshold = self.config.min_score if o.min_score is None else o.min_score
-                instances = [inst for inst in instances if inst.score >= threshold]
-                instances = instances[
-                    : self.config.max_instances if o.max_instances is None else o.max_instances
-                ]
+                instances = select_instances(instances, self.config, o.max_instances, o.min_score)
             t_icp = _ms(start)
             timing = {
                 "preprocess": t_pre[b],

@@ -371,10 +371,22 @@ def postprocess(
     instances.sort(key=lambda inst: -inst.score)
     diameters = {index: spec.diameter_m for index, spec in specs.items()}
     instances = suppress_duplicates(instances, diameters, config.nms_radius_factor, config.nms_across_classes)
+    return select_instances(instances, config, max_instances, min_score)
+
+
+def select_instances(
+    instances: Sequence[Instance],
+    config: PostprocessConfig,
+    max_instances: int | None = None,
+    min_score: float | None = None,
+) -> list[Instance]:
+    """The instances scoring at least ``min_score`` (default ``config.min_score``), at most
+    ``max_instances`` of them (never more than ``config.max_instances``), in their given order (best
+    first). The network path and the pose search both end with it."""
     threshold = config.min_score if min_score is None else min_score
-    instances = [inst for inst in instances if inst.score >= threshold]
+    kept = [inst for inst in instances if inst.score >= threshold]
     cap = config.max_instances if max_instances is None else min(max_instances, config.max_instances)
-    return instances[:cap]
+    return kept[:cap]
 
 
 def alternative_classes(
