@@ -2,7 +2,8 @@
 
 Why threads: the per-instance work (Open3D ICP, KD-tree queries, the depth test) runs in C++ with the GIL
 released, so threads of one process use every core without copying the scene to other processes. Measured
-on the 2-core machine: 100 Open3D point-to-point ICPs x 4 take 0.93 s serially and 0.49 s on 2 threads.
+on the 2-core machine (``python benchmarks/model/pipeline_speed.py``): 4 x 100 small Open3D point-to-point
+ICPs take 0.49 s serially and 0.35 s on 2 threads (x1.4; the Python between the calls holds the GIL).
 """
 
 from __future__ import annotations

@@ -150,8 +150,8 @@ def cluster_centres(
     one seed per occupied bandwidth cell, each moved to the mean of the votes within ``bandwidth`` until it
     stops, modes closer than ``bandwidth`` to a better-supported one dropped, every vote labelled with its
     nearest mode. Written here, vectorised over all seeds, because scikit-learn runs one Python loop per
-    seed with input validation at each step: 1.4 s of a 12 s hard frame (three passes, ~24 parts) against
-    ~20 ms for the same modes here (tests check the labels agree with scikit-learn's).
+    seed with input validation at each step: on ~3000 votes of 25 parts, 455 ms against 19 ms for the same
+    labels (``python benchmarks/model/pipeline_speed.py``; tests check the agreement too).
 
     Args:
         centres: (M, 3) predicted object centres.

@@ -1,0 +1,82 @@
+"""Two speed facts the pipeline's design rests on, measured side by side in one run:
+``python benchmarks/model/pipeline_speed.py``.
+
+1. Mean shift of network votes: scikit-learn's ``MeanShift`` (one Python loop per seed) against the
+   vectorised :func:`slprnet.pipeline.postprocess.cluster_centres`, on synthetic votes the size of a
+   three-pass hard frame (~3000 votes around 25 parts plus stray votes); labels compared by adjusted Rand.
+2. Open3D point-to-point ICP, 4 batches of 100 small registrations, serially and on 2 threads of
+   :class:`slprnet.pipeline.parallel.WorkerPool` (Open3D releases the GIL, so threads scale).
+
+Prints medians over ``--repeats`` runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import open3d as o3d
+from sklearn.cluster import MeanShift
+from sklearn.metrics import adjusted_rand_score
+
+from slprnet.pipeline.parallel import WorkerPool
+from slprnet.pipeline.postprocess import cluster_centres
+
+REG = o3d.pipelines.registration
+
+
+def votes(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    modes = rng.random((25, 3)) * 0.5
+    parts = [m + rng.normal(0, 0.008, (int(rng.integers(10, 200)), 3)) for m in modes]
+    return np.concatenate([*parts, rng.random((100, 3)) * 0.5])
+
+
+def icp_batch(_: int) -> None:
+    rng = np.random.default_rng(0)
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((3000, 3))))
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((300, 3))))
+    criteria = REG.ICPConvergenceCriteria(max_iteration=10)
+    for _ in range(100):
+        REG.registration_icp(
+            source, target, 0.05, np.eye(4), REG.TransformationEstimationPointToPoint(), criteria
+        )
+
+
+def timed(fn) -> float:  # type: ignore[no-untyped-def]
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    args = parser.parse_args()
+    sk, ours, ari = [], [], []
+    for seed in range(args.repeats):
+        x = votes(seed)
+        ms = MeanShift(bandwidth=0.025, bin_seeding=True, min_bin_freq=1, cluster_all=False)
+        ref: list[np.ndarray] = []
+        sk.append(timed(lambda: ref.append(ms.fit(x).labels_)))  # noqa: B023
+        got: list[np.ndarray] = []
+        ours.append(timed(lambda: got.append(cluster_centres(x, 0.025))))  # noqa: B023
+        ari.append(adjusted_rand_score(ref[0], got[0]))
+    a, b = statistics.median(sk), statistics.median(ours)
+    print(
+        f"mean shift, ~3000 votes: scikit-learn {a * 1e3:.0f} ms, vectorised {b * 1e3:.0f} ms "
+        f"(x{a / b:.0f}), "
+        f"adjusted Rand min {min(ari):.3f}"
+    )
+    pool = WorkerPool(2)
+    serial = [timed(lambda: [icp_batch(i) for i in range(4)]) for _ in range(args.repeats)]
+    threaded = [timed(lambda: pool.map(icp_batch, range(4))) for _ in range(args.repeats)]
+    pool.close()
+    a, b = statistics.median(serial), statistics.median(threaded)
+    print(f"Open3D ICP, 4 x 100: serial {a:.2f} s, 2 threads {b:.2f} s (x{a / b:.2f})")
+
+
+if __name__ == "__main__":
+    main()

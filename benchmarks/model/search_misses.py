@@ -1,0 +1,100 @@
+"""Why the pose search misses parts: ``python benchmarks/model/search_misses.py [--scenes 10]``.
+
+For every visible instance (occlusion <= 0.5) of the first ``--scenes`` bins that the shipped model does not
+find (no detection of its class within the Siléane threshold), the depth test (``slprnet.pipeline.
+hypotheses.depth_support``, the score the search ranks by) of the true pose is compared with that of the
+nearest detection of its class within half a diameter:
+
+- ``search did not reach the true pose``: the true pose scores higher — more or better search would find it;
+- ``ranking prefers a wrong pose``: the detection scores at least as high — the score is at fault;
+- ``no detection nearby``: nothing of its class within half a diameter.
+
+Writes ``--out`` (default ``benchmarks/model/reports/search_misses_<split>_<scenes>.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+from pathlib import Path
+
+import numpy as np
+
+from slprnet.evaluation.detectors import default_model_path, load_estimator
+from slprnet.evaluation.runner import MAX_OCCLUSION, THRESHOLD_FACTOR, objects_of_dataset
+from slprnet.geometry.pose_distance import pose_distance_matrix
+from slprnet.pipeline.hypotheses import RayIndex, depth_support
+from slprnet.pipeline.preprocess import depth_to_points
+from slprnet.pipeline.refine import SceneCloud
+from slprnet.scenes.shard import load_dataset
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=default_model_path())
+    parser.add_argument("--data", type=Path, default=Path("data/test_single"))
+    parser.add_argument("--scenes", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    est = load_estimator(args.model, threads=args.threads)
+    icp = est.config.icp
+    ds = load_dataset(args.data)
+    objs = objects_of_dataset(ds)
+
+    def depth_score(scene: SceneCloud, R: np.ndarray, t: np.ndarray, name: str) -> float:
+        d = objs[name].diameter_m
+        surface = est.surfaces.get(est.objects[name])
+        rays = RayIndex(scene.crop(t, icp.search_crop_factor * d))
+        visible = surface.points[surface.visible(R, t, icp.facing_cos)]
+        tolerance = max(icp.depth_tolerance_factor * d, icp.min_distance_m)
+        support = depth_support(rays, visible @ R.T + t, tolerance)
+        return support.score(icp.violation_weight, len(surface.points))
+
+    table: collections.Counter[str] = collections.Counter()
+    for i in range(min(args.scenes, len(ds))):
+        sc = ds[i]
+        fx, fy, cx, cy = (float(v) for v in sc.intrinsics)
+        found = est.estimate_depth(sc.depth, fx, fy, cx, cy, sc.depth_scale).instances
+        scene = SceneCloud(depth_to_points(sc.depth, fx, fy, cx, cy, sc.depth_scale))
+        for j in range(sc.num_instances):
+            if sc.inst_occlusion[j] > MAX_OCCLUSION:
+                continue
+            name = ds.object_names[sc.inst_class[j] - 1]
+            o = objs[name]
+            mine = [k for k in found if k.class_name == name]
+            if mine:
+                dist = pose_distance_matrix(
+                    np.stack([k.R for k in mine]),
+                    np.stack([k.t for k in mine]),
+                    sc.inst_R[j : j + 1],
+                    sc.inst_t[j : j + 1],
+                    o.Lambda,
+                    o.symmetry,
+                )
+                if dist.min() < THRESHOLD_FACTOR * o.diameter_m:
+                    table["found"] += 1
+                    continue
+            near = [k for k in mine if np.linalg.norm(k.t - sc.inst_t[j]) < 0.5 * o.diameter_m]
+            if not near:
+                table["no detection nearby"] += 1
+                continue
+            k = min(near, key=lambda k: float(np.linalg.norm(k.t - sc.inst_t[j])))
+            truth = depth_score(scene, sc.inst_R[j], sc.inst_t[j], name)
+            if truth > depth_score(scene, k.R, k.t, name):
+                table["search did not reach the true pose"] += 1
+            else:
+                table["ranking prefers a wrong pose"] += 1
+    report = {
+        "command": f"python benchmarks/model/search_misses.py --data {args.data} --scenes {args.scenes}",
+        "visible_instances": sum(table.values()),
+        "outcomes": dict(table),
+    }
+    out = args.out or Path(f"benchmarks/model/reports/search_misses_{args.data.name}_{args.scenes}.json")
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
