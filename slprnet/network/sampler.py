@@ -261,8 +261,9 @@ def geometric_sample(
     region; ``geometry_share * k`` indices are drawn uniformly from it (all of it when it is smaller) and
     the rest uniformly from the flat region (topped up from the geometry region when that is too small).
 
-    The paper gives no threshold or ratios. On a hard test bin at N = 4096 (depth noise included) the
-    variation has median 18 and 66th percentile 24 degrees, so 25 degrees puts about a third of the points
+    The paper gives no threshold or ratios. On a hard test bin at N = 4096 (depth noise included; scene 0
+    of test_single, read off :func:`normal_variation` once) the variation has median 18 and 66th percentile
+    24 degrees, so 25 degrees puts about a third of the points
     (edges, rims, contacts between parts) in the geometry region.
 
     Args:
