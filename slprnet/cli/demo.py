@@ -62,7 +62,10 @@ def register(parser: argparse.ArgumentParser) -> None:
         "--parts", type=_parts, default=(8, 10), help="parts dropped, N or MIN-MAX (default 8-10)"
     )
     parser.add_argument(
-        "--min-score", type=float, default=0.3, help="lowest detection score picked (default 0.3)"
+        "--min-score",
+        type=float,
+        default=None,
+        help="lowest detection score picked (default 0.6, slprnet.demo.episode.DemoConfig.min_score)",
     )
     parser.add_argument("--gui", action="store_true", help="show pybullet's GUI (needs a display)")
     parser.add_argument("--no-pictures", action="store_true", help="skip the episode strip and GIF")
@@ -97,7 +100,7 @@ def _run(args: argparse.Namespace, url: str) -> dict[str, Any]:
             seed=args.seed,
             objects=objects,
             n_parts=args.parts,
-            min_score=args.min_score,
+            **({} if args.min_score is None else {"min_score": args.min_score}),
             snapshots=not args.no_pictures,
             gui=args.gui,
         )

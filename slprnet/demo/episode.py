@@ -61,7 +61,9 @@ class DemoConfig:
         seed: seeds the bin, the sensor noise and the planner.
         objects: part classes dropped into the bin (default: every class of the pose source).
         n_parts: ``(min, max)`` parts dropped.
-        min_score: detections below this score are not picked (still avoided).
+        min_score: detections below this score are not picked (still avoided). In two demo benchmarks
+            of v0.2 with a threshold of 0.3 and 0.5 (53 picks of mixed bins), the poses of the targets
+            picked were correct for 0 of 6 below 0.5, 3 of 5 in [0.5, 0.6) and 40 of 42 from 0.6 up.
         max_stuck: stirs of the pile allowed in a row when no pick is feasible (then the episode stops).
         snapshots: render snapshots for the strip and the GIF.
         gui: show pybullet's GUI.
@@ -71,7 +73,7 @@ class DemoConfig:
     seed: int = 0
     objects: tuple[str, ...] | None = None
     n_parts: tuple[int, int] = (8, 10)
-    min_score: float = 0.3
+    min_score: float = 0.6
     max_stuck: int = 2
     snapshots: bool = True
     gui: bool = False

@@ -50,7 +50,9 @@ class PickerConfig:
     Attributes:
         approach_m: pre-grasp distance back along the approach.
         lift_z_m: tcp height (world) the part is lifted to before the transfer.
-        opening_margin_m: the fingers open this much wider than the part, when the stroke allows.
+        opening_margin_m: the fingers open this much wider than the part, when the stroke allows (6 mm
+            a side: poses are within 1-2 mm; robot stack only, first 8 seeds of five classes: 21 of 23
+            picks with 22 mm, 27 of 28 with 12 mm, the narrower fingers fitting between more neighbours).
         min_margin_m: the least extra opening a grasp needs (wider parts are not grasped that way).
         min_top_down: cosine of the largest approach tilt from vertical.
         shallower_steps_m: tcp shifts back along the approach tried when the fingers would hit
@@ -68,10 +70,10 @@ class PickerConfig:
 
     approach_m: float = 0.08
     lift_z_m: float = 0.45
-    opening_margin_m: float = 0.022
+    opening_margin_m: float = 0.012
     min_margin_m: float = 0.01
     min_top_down: float = 0.5
-    shallower_steps_m: tuple[float, ...] = (0.0, 0.006, 0.012, 0.018)
+    shallower_steps_m: tuple[float, ...] = (0.0, 0.005, 0.01, 0.015, 0.02)
     clearance_points: int = 4
     min_contact_points: int = 15
     target_exclusion_m: float = 0.008
@@ -175,15 +177,22 @@ class Picker:
 
     # -- gripper geometry ----------------------------------------------------------------------------
 
-    def _measure_openings(self) -> tuple[FloatArray, FloatArray]:
-        """(finger angles, opening between the pads' inner faces) measured on the kinematic model."""
+    def _measure_openings(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(finger angles, opening between the pads' inner faces, how far the pads' tips reach past the
+        tcp along the approach) measured on the kinematic model.
+
+        The 2F-85's pads ride a parallel four-bar linkage: they stay parallel but move along the
+        approach as they close (about 9 mm between wide open and a 60 mm part), so the reach is a
+        function of the opening, anchored at the open gripper's ``FingerGeometry.tip_below_tcp_m``.
+        """
         kin, p = self.kin, self.kin.p
         from slprnet.demo.robot import _link_indices
 
         links = _link_indices(p, kin.body, kin.cid)
         pads = [links[name] for name in PAD_LINKS]
         fingers = np.linspace(FINGER_OPEN, FINGER_CLOSED, 33)
-        openings = []
+        openings, along = [], []
+        tcp = kin.tcp_pose(np.zeros(6))
         for f in fingers:
             kin.set_q(np.zeros(6), float(f))
             a, b = (
@@ -193,12 +202,19 @@ class Picker:
                 for j in pads
             )
             openings.append(float(np.linalg.norm(a - b)) - self.geometry.pad_thickness_m)
-        return fingers, np.asarray(openings)
+            along.append(float((0.5 * (a + b) - tcp[:3, 3]) @ tcp[:3, 2]))
+        reach = self.geometry.tip_below_tcp_m + (np.asarray(along) - along[0])
+        return fingers, np.asarray(openings), reach
 
     def finger_for(self, opening_m: float) -> float:
         """Finger joint angle that leaves ``opening_m`` between the pads."""
-        fingers, openings = self._opening_table
+        fingers, openings, _ = self._opening_table
         return float(np.interp(opening_m, openings[::-1], fingers[::-1]))
+
+    def reach_for(self, opening_m: float) -> float:
+        """How far past the tcp, along the approach, the pads' tips are when ``opening_m`` apart."""
+        _, openings, reach = self._opening_table
+        return float(np.interp(opening_m, openings[::-1], reach[::-1]))
 
     # -- poses ---------------------------------------------------------------------------------------
 
@@ -243,7 +259,7 @@ class Picker:
         )
 
     def _centre_on_part(
-        self, gc: GraspCandidate, target: ObservedPart, opening: float
+        self, gc: GraspCandidate, target: ObservedPart, opening: float, reach: float
     ) -> tuple[GraspCandidate, float, int]:
         """Centre the grasp on the part's material between the pads.
 
@@ -259,7 +275,8 @@ class Picker:
         model = self._model_points(target.name) @ T[:3, :3].T + T[:3, 3]
         R, t = gc.T_world_tcp[:3, :3], gc.T_world_tcp[:3, 3]
         local = (model - t) @ R
-        strip = (np.abs(local[:, 1]) <= 0.011) & (local[:, 2] >= -0.028) & (local[:, 2] <= 0.010)
+        top = self.geometry.pad_top_m
+        strip = (np.abs(local[:, 1]) <= 0.011) & (local[:, 2] >= -top) & (local[:, 2] <= reach)
         strip &= np.abs(local[:, 0]) <= opening / 2.0
         if not strip.any():
             return gc, 0.0, 0
@@ -332,10 +349,13 @@ class Picker:
             tried += 1
             opening = min(GRIPPER_MAX_OPENING_M, base.width_m + cfg.opening_margin_m)
             f_open = self.finger_for(opening)
+            reach = self.reach_for(base.width_m)
             for back in cfg.shallower_steps_m:
-                if back > 0 and not _pads_hold(base.depth_m, back):
+                if back > 0 and not _pads_hold(base.depth_m, back, reach):
                     break
-                gc, contact_width, n_contact = self._centre_on_part(base.shifted(back), target, opening)
+                gc, contact_width, n_contact = self._centre_on_part(
+                    base.shifted(back), target, opening, reach
+                )
                 if n_contact < cfg.min_contact_points:
                     counts["contact"] += 1
                     continue
@@ -377,7 +397,12 @@ class Picker:
         q_grasp = kin.ik(gc.T_world_tcp, REST_Q, rest_q=REST_Q, restarts=2, rng=self.rng)
         if q_grasp is None:
             return None, "ik"
-        if not free_open_but_target(q_grasp):
+        # The 2F-85's pads travel on a four-bar linkage: closing from wide open they sweep about 10 mm
+        # further along the approach before they meet the part. A part lying flat on the floor is
+        # otherwise grasped with pads that close onto the floor and stall there, so the closing stroke
+        # is checked too (the part itself is allowed: the pads stop on it).
+        closing = np.linspace(f_open, max(f_open, f_closed), 5)
+        if any(kin.in_collision(q_grasp, float(f), ignore=(target_body,)) for f in closing):
             return None, "grasp_collision"
         q_pre = kin.ik(gc.retreat(cfg.approach_m), q_grasp, restarts=0)
         if q_pre is None or not free_open(q_pre):
@@ -598,11 +623,12 @@ class Picker:
         return ExecutionResult(closed, stall, lifted, cell.sim_time - t0)
 
 
-def _pads_hold(depth_m: float, back_m: float, min_overlap_m: float = 0.008) -> bool:
+def _pads_hold(depth_m: float, back_m: float, reach_m: float, min_overlap_m: float = 0.008) -> bool:
     """Whether pads still overlap a part of ``depth_m`` along the approach by ``min_overlap_m`` when the
-    tcp sits ``back_m`` before the part's centre (pads span 28 mm before to 10 mm past the tcp)."""
-    lo = max(-depth_m / 2.0, -back_m - 0.028)
-    hi = min(depth_m / 2.0, -back_m + 0.010)
+    tcp sits ``back_m`` before the part's centre (pads span from 28 mm before the tcp to ``reach_m``
+    past it, :meth:`Picker.reach_for`)."""
+    lo = max(-depth_m / 2.0, -back_m - FingerGeometry.pad_top_m)
+    hi = min(depth_m / 2.0, -back_m + reach_m)
     return hi - lo >= min(min_overlap_m, 0.6 * depth_m)
 
 

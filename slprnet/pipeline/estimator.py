@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from slprnet.pipeline.hypotheses import search_and_refine
+from slprnet.pipeline.hypotheses import refine_search, search_instance
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
@@ -38,7 +38,7 @@ from slprnet.pipeline.preprocess import (
     preprocess_points,
     resample_indices,
 )
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
+from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, refine_pose
 from slprnet.pipeline.types import (
     NO_REFINEMENT,
     EstimateOptions,
@@ -386,33 +386,50 @@ class PoseEstimator:
         icp: IcpConfig = self.config.icp
         alts = list(alternatives) if alternatives is not None else [() for _ in instances]
 
+        def as_class(inst: Instance, index: int, surface: ModelSurface, result: tuple[Any, ...]) -> Instance:
+            spec = self.classes[index - 1]
+            R, t, refinement, support = result
+            min_facing = (
+                icp.score_view_fraction * surface.typical_visible(icp.facing_cos)
+                if icp.score_view_fraction > 0
+                else 0.0
+            )
+            return inst.replace(
+                class_name=spec.name,
+                class_index=spec.index,
+                R=R,
+                t=t,
+                refinement=refinement,
+                score=support.confirmed_fraction(icp.violation_weight, min_facing),
+            )
+
         def search_one(job: tuple[Instance, tuple[int, ...]]) -> Instance | None:
             inst, others = job
-            best: Instance | None = None
-            best_area = -np.inf
+            searched = []
             for index in (inst.class_index, *others):
                 spec = self.classes[index - 1]
                 surface = self.surfaces.get(self.objects[spec.name])
-                result = search_and_refine(
-                    scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp
-                )
+                outcome = search_instance(scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
+                if outcome is not None and outcome.candidates:
+                    # (None: fewer scene points near it than ICP needs, no part can be there.)
+                    searched.append((index, spec, surface, outcome))
+            if not searched:
+                return None
+            if self.config.alternative_choice == "searched":
+                # The class is chosen on the search's fits; only the winner pays for refinement.
+                searched = [max(searched, key=lambda s: s[3].explained_area(s[2], icp.violation_weight))]
+            best: Instance | None = None
+            best_area = -np.inf
+            for index, spec, surface, outcome in searched:
+                result = refine_search(scene, outcome, surface, spec.diameter_m, spec.symmetry, icp)
                 if result is None:
-                    # Fewer scene points near it than ICP needs: no part can be there.
                     continue
-                R, t, refinement, support = result
+                support = result[3]
                 area = (
                     support.inliers - icp.violation_weight * support.violations
                 ) * surface.area_per_sample_m2
                 if area > best_area:
-                    best_area = area
-                    best = inst.replace(
-                        class_name=spec.name,
-                        class_index=spec.index,
-                        R=R,
-                        t=t,
-                        refinement=refinement,
-                        score=support.confirmed_fraction(icp.violation_weight),
-                    )
+                    best_area, best = area, as_class(inst, index, surface, result)
             return best
 
         found = [

@@ -115,12 +115,13 @@ class DepthSupport:
         """
         return (self.inliers - violation_weight * self.violations) / float(max(samples, 1))
 
-    def confirmed_fraction(self, violation_weight: float) -> float:
+    def confirmed_fraction(self, violation_weight: float, min_facing: float = 0.0) -> float:
         """Share of the samples the camera should see that the depth data confirms, in ``[0, 1]``, less
         the weighted violations: 1 for a fully visible, exactly placed part; occlusion lowers it, which
-        is what a robot choosing the next pick wants to know."""
+        is what a robot choosing the next pick wants to know. The share is taken over at least
+        ``min_facing`` samples (see ``IcpConfig.score_view_fraction``)."""
         net = self.inliers - violation_weight * self.violations
-        return float(np.clip(net / max(self.facing, 1), 0.0, 1.0))
+        return float(np.clip(net / max(self.facing, min_facing, 1), 0.0, 1.0))
 
 
 class RayIndex:
@@ -300,7 +301,33 @@ def search_pose(
     return results
 
 
-def search_and_refine(
+@dataclass(frozen=True)
+class SearchOutcome:
+    """What the multi-start search of one instance left for refinement.
+
+    Attributes:
+        candidates: the best search results, best first.
+        rays: the scene crop around the instance, for the depth test.
+        tolerance_m: the depth-test tolerance used.
+        sample_step: the search used every ``sample_step``-th model sample, so one search sample stands
+            for ``sample_step`` samples of the model's surface.
+    """
+
+    candidates: list[SearchResult]
+    rays: RayIndex
+    tolerance_m: float
+    sample_step: int
+
+    def explained_area(self, surface: ModelSurface, violation_weight: float) -> float:
+        """Observed surface (m²) the best candidate explains: confirmed samples less weighted violations."""
+        if not self.candidates:
+            return -np.inf
+        support = self.candidates[0].support
+        net = support.inliers - violation_weight * support.violations
+        return float(net * self.sample_step * surface.area_per_sample_m2)
+
+
+def search_instance(
     scene: SceneCloud,
     R: np.ndarray,
     t: np.ndarray,
@@ -308,8 +335,8 @@ def search_and_refine(
     diameter_m: float,
     symmetry: Symmetry,
     config: IcpConfig,
-) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
-    """Multi-start search from the network's centre, coarse-to-fine ICP of the best starts, depth test.
+) -> SearchOutcome | None:
+    """Multi-start search from the network's centre (the rounds of :func:`search_pose`).
 
     Args:
         scene: full-resolution scene points.
@@ -320,9 +347,8 @@ def search_and_refine(
         config: search and ICP thresholds.
 
     Returns:
-        ``(R, t, refinement, support)`` with ``support`` the depth test of the returned pose over the
-        visible model side (unoccluded by the model itself), or None when too few scene points lie near
-        the instance to judge any pose.
+        The search's candidates, or None when too few scene points lie near the instance to judge any
+        pose.
     """
     crop = scene.crop(np.asarray(t, dtype=np.float64), config.search_crop_factor * diameter_m)
     if len(crop) < config.min_crop_points:
@@ -348,17 +374,57 @@ def search_and_refine(
         tolerance,
         config.violation_weight,
     )
+    return SearchOutcome(candidates, rays, tolerance, step)
+
+
+def refine_search(
+    scene: SceneCloud,
+    outcome: SearchOutcome,
+    surface: ModelSurface,
+    diameter_m: float,
+    symmetry: Symmetry,
+    config: IcpConfig,
+) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
+    """Coarse-to-fine ICP of a search's candidates; the best by the depth test of its visible side.
+
+    Returns:
+        ``(R, t, refinement, support)`` with ``support`` the depth test of the returned pose over the
+        visible model side (unoccluded by the model itself), or None when the search left no candidate.
+    """
     # The depth test judges every refined pose, so ICP needs no leash here: a move limit would only return
     # the coarser search pose where fine ICP turned or slid it further (measured: AP 0.47 with the
     # network path's 30 degree / 0.25 diameter limits, 0.52 without, 10 hard scenes).
     unleashed = replace(config, max_rotation_deg=180.0, max_translation_factor=config.search_crop_factor)
     best: tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None = None
     best_score = -np.inf
-    for cand in candidates:
+    for cand in outcome.candidates:
         R1, t1, refinement = refine_pose(scene, cand.R, cand.t, surface, diameter_m, symmetry, unleashed)
         visible = surface.points[surface.visible(R1, t1, config.facing_cos)]
-        support = depth_support(rays, visible @ R1.T + t1, tolerance)
+        support = depth_support(outcome.rays, visible @ R1.T + t1, outcome.tolerance_m)
         score = support.score(config.violation_weight, len(surface.points))
         if score > best_score:
             best, best_score = (R1, t1, refinement, support), score
     return best
+
+
+def search_and_refine(
+    scene: SceneCloud,
+    R: np.ndarray,
+    t: np.ndarray,
+    surface: ModelSurface,
+    diameter_m: float,
+    symmetry: Symmetry,
+    config: IcpConfig,
+) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
+    """Multi-start search from the network's centre, coarse-to-fine ICP of the best starts, depth test
+    (:func:`search_instance`, then :func:`refine_search`).
+
+    Returns:
+        ``(R, t, refinement, support)`` with ``support`` the depth test of the returned pose over the
+        visible model side (unoccluded by the model itself), or None when too few scene points lie near
+        the instance to judge any pose.
+    """
+    outcome = search_instance(scene, R, t, surface, diameter_m, symmetry, config)
+    if outcome is None:
+        return None
+    return refine_search(scene, outcome, surface, diameter_m, symmetry, config)

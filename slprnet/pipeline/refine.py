@@ -47,7 +47,7 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
-from slprnet.geometry.rotations import geodesic_angle
+from slprnet.geometry.rotations import geodesic_angle, super_fibonacci_rotations
 from slprnet.geometry.symmetry import Symmetry
 from slprnet.geometry.transforms import make_transform
 from slprnet.pipeline.types import IcpConfig, Refinement
@@ -97,6 +97,27 @@ class ModelSurface:
         self._raycaster: o3d.t.geometry.RaycastingScene | None = None
         self._mesh_arrays: tuple[np.ndarray, np.ndarray] | None = None
         self._lock = threading.Lock()
+        self._typical: dict[tuple[float, int, float], float] = {}
+
+    def typical_visible(self, cos_min: float = 0.0, views: int = 64, distance_m: float = 0.6) -> float:
+        """Median number of samples :meth:`visible` keeps over ``views`` rotations spread over SO(3), the
+        object ``distance_m`` in front of the camera: how much of it a camera usually sees.
+
+        Computed once per ``(cos_min, views, distance_m)`` and cached.
+        """
+        key = (float(cos_min), int(views), float(distance_m))
+        with self._lock:
+            cached = self._typical.get(key)
+        if cached is not None:
+            return cached
+        t = np.array([0.0, 0.0, distance_m])
+        counts = [
+            int(np.count_nonzero(self.visible(R, t, cos_min))) for R in super_fibonacci_rotations(views)
+        ]
+        value = float(np.median(counts)) if counts else 0.0
+        with self._lock:
+            self._typical[key] = value
+        return value
 
     def visible(self, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0, tol_m: float = 5e-4) -> np.ndarray:
         """Which samples a camera at the origin sees under pose ``(R, t)``: facing it and not hidden by

@@ -195,6 +195,13 @@ class IcpConfig:
         depth_tolerance_factor: depth difference still counted as the same surface in the depth test
             (floored at ``min_distance_m``).
         violation_weight: weight of a model sample the camera sees through, against one that matches.
+        score_view_fraction: a searched instance's score, the share of its visible side the depth data
+            confirms, is taken over at least this fraction of the object's typical visible side (the
+            median over views, :meth:`~slprnet.pipeline.refine.ModelSurface.typical_visible`): a pose that
+            shows the camera a sliver only (a gear edge-on, fitted into another part's face) cannot score
+            high on a handful of confirmed samples. 0 turns it off. First 10 hard test_mixed bins, one
+            pass (``benchmarks/model/sweep_search.py``): AP 0.440 off, 0.439 at 0.5 (the ranking of
+            correct poses hardly changes); in the demo, wrong edge-on gears had been picked at 0.65.
     """
 
     method: str = "generalized"
@@ -221,8 +228,11 @@ class IcpConfig:
     search_keep: int = 3
     depth_tolerance_factor: float = 0.02
     violation_weight: float = 2.0
+    score_view_fraction: float = 0.0
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.score_view_fraction <= 1.0:
+            raise ValueError(f"score_view_fraction must lie in [0, 1], got {self.score_view_fraction}")
         if self.method not in ("generalized", "point_to_plane"):
             raise ValueError(f"method must be 'generalized' or 'point_to_plane', got {self.method!r}")
         if not self.distance_factors or any(f <= 0 for f in self.distance_factors):
@@ -285,6 +295,12 @@ class PostprocessConfig:
             should pass it as the class filter.
         max_alternative_classes: at most this many alternatives per instance, most probable first
             (mixed, same bins: 1 -> AP 0.362 at 11.4 s per bin, 2 -> 0.405 at 13.9 s, 4 -> 0.473 at 15.8 s).
+        alternative_choice: ``"searched"``: the class is chosen by the area the multi-start search's
+            best fit explains, and only that class's candidates are refined; ``"refined"``: every class is
+            refined and chosen by its refined fit (the refinement's generalized ICP is the costliest step
+            of the pipeline, so that pays it once per class). First 10 hard test_mixed bins, one pass
+            (``benchmarks/model/sweep_search.py``): refined AP 0.440 at 24.8 s per bin, searched 0.392 at
+            16.8 s (measured while another benchmark shared the 2 cores).
         icp: :class:`IcpConfig`.
     """
 
@@ -302,9 +318,14 @@ class PostprocessConfig:
     min_points: int = 32
     alternative_class_prob: float = 0.05
     max_alternative_classes: int = 4
+    alternative_choice: str = "refined"
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
+        if self.alternative_choice not in ("searched", "refined"):
+            raise ValueError(
+                f"alternative_choice must be 'searched' or 'refined', got {self.alternative_choice!r}"
+            )
         if self.bandwidth_factor <= 0:
             raise ValueError(f"bandwidth_factor must be positive, got {self.bandwidth_factor}")
         if self.passes < 1:

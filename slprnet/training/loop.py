@@ -138,6 +138,24 @@ def _write_run_config(run_dir: Path, config: TrainConfig, classes: ClassInfo, in
     tmp.replace(run_dir / "config.json")
 
 
+# What --init may change: the sampler in front of the pose network. The sampling ablation (paper
+# Table 5) fine-tunes one trained pose network behind samplers of other kinds and sizes.
+_SAMPLER_FIELDS = frozenset({"sampler", "num_samples"})
+
+
+def _load_matching(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
+    """Load every tensor of ``state`` whose name and shape ``model`` shares; return the names kept fresh.
+
+    A learned sampler's output layer decodes ``3 K`` numbers, so a checkpoint at another ``K`` keeps
+    its encoder and hidden layers and restarts only that layer (and a sampler of another kind starts
+    afresh).
+    """
+    own = model.state_dict()
+    usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(usable, strict=False)
+    return sorted(k for k in own if k not in usable)
+
+
 def train(
     config: TrainConfig,
     train_source: SceneSource,
@@ -166,7 +184,8 @@ def train(
         stop_after: stop after this many steps of this call (the schedule still spans
             ``config.train.steps``); ``last.pt`` is written, so a later ``resume`` continues.
         init_from: a checkpoint whose network weights start this run (fine-tuning: the optimiser, the
-            schedule and the step count start afresh). Its model config and classes must equal this run's.
+            schedule and the step count start afresh). Its classes and pose network must equal this run's;
+            its sampler may differ in kind or ``num_samples`` (the tensors that no longer fit restart).
             Ignored on ``resume`` (the run's own checkpoint wins).
 
     Raises:
@@ -205,9 +224,13 @@ def train(
     initial: Checkpoint | None = None
     if init_from is not None and resumed is None:
         initial = load_checkpoint(init_from)
-        if initial.model_config.to_dict() != config.model.to_dict():
+        mine = {k: v for k, v in config.model.to_dict().items() if k not in _SAMPLER_FIELDS}
+        theirs = {k: v for k, v in initial.model_config.to_dict().items() if k not in _SAMPLER_FIELDS}
+        if mine != theirs:
+            differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
             raise TrainError(
-                f"{init_from}: its model config differs from this run's (init needs the same network)"
+                f"{init_from}: its model config differs from this run's in {differ} (init needs the same "
+                f"pose network; only {sorted(_SAMPLER_FIELDS)} may change)"
             )
         if list(initial.class_names) != list(classes.names):
             raise TrainError(
@@ -252,8 +275,11 @@ def train(
             random.setstate(_python_state(resumed.rng["python"]))
         say(f"resumed from {last_path} at step {step}")
     elif initial is not None:
-        model.load_state_dict(initial.model_state)
-        say(f"initialised the network from {init_from} (trained {initial.step} steps there)")
+        restarted = _load_matching(model, initial.model_state)
+        say(
+            f"initialised the network from {init_from} (trained {initial.step} steps there)"
+            + (f"; restarted {len(restarted)} tensors of another shape or sampler" if restarted else "")
+        )
 
     batcher = SampleBatcher(
         train_source,
@@ -292,7 +318,11 @@ def train(
             path,
         )
 
-    if resumed is None and initial is None and model.sampler is not None:
+    sampler_is_new = initial is not None and (
+        initial.model_config.sampler != config.model.sampler
+        or initial.model_config.num_samples != config.model.num_samples
+    )
+    if resumed is None and (initial is None or sampler_is_new) and model.sampler is not None:
         model.sampler.init_from_points(
             batcher.batch(0, 0)["points"].to(dev), torch.Generator().manual_seed(loop.seed)
         )

@@ -116,3 +116,20 @@ def test_symmetry_aware_rotation_error() -> None:
     upside = np.diag([1.0, -1.0, -1.0])
     assert rotation_error_deg(R @ upside, R, flip) == pytest.approx(0.0, abs=1e-6)
     assert rotation_error_deg(R @ upside, R, rev) == pytest.approx(180.0, abs=1e-6)
+
+
+def test_flat_gears_are_held_between_the_pads(tmp_path, catalog) -> None:
+    # Gears lying flat on the bin floor are only 12 mm tall: the 2F-85's pads sweep about 9 mm further
+    # down while closing on them, so a grasp planned with the open gripper's reach closed onto the
+    # floor (seed 0: picks 4 and 5 stalled there, one dropped). Planned with the reach at the gear's
+    # width and the closing stroke checked, every pick closes both pads on the gear.
+    report = run_episode(
+        SimulatedPoses(("gear",)),
+        tmp_path,
+        DemoConfig(picks=5, seed=0, objects=("gear",), snapshots=False),
+        catalog=catalog,
+    )
+    assert report["picks"] == 5, report["stop_reason"]
+    detail = json.dumps(report["picks_detail"], indent=1)[:3000]
+    assert all(entry["fingers_closed_on_part"] for entry in report["picks_detail"]), detail
+    assert report["successes"] == 5, detail

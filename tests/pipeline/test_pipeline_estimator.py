@@ -204,16 +204,18 @@ def test_pose_search_recovers_rotations_the_network_got_wrong(scene) -> None:
     assert len(best) == 1 and best[0].score == max(i.score for i in result.instances)
 
 
-def test_search_tries_the_classes_the_network_hesitated_between(scene) -> None:
+@pytest.mark.parametrize("choice", ["refined", "searched"])
+def test_search_tries_the_classes_the_network_hesitated_between(scene, choice: str) -> None:
     """The duck's votes say bunny (p ~ 0.73) over duck (~ 0.27): searched only as a bunny, the duck is
-    lost; searched as every class the votes near it allow, it comes back as a duck in its true pose."""
+    lost; searched as every class the votes near it allow, it comes back as a duck in its true pose,
+    whether the class is chosen on the refined fits or on the search's (then only the winner is refined)."""
     pts = scene[0].points
     _, truth, _, _ = scene
     duck_t = truth[1][2]
     off, _ = make(scene, mislabel=(2, 1), alternative_class_prob=1.0)
     near = [i for i in off.estimate(pts).instances if np.linalg.norm(i.t - duck_t) < 0.02]
     assert all(i.class_name == "bunny" for i in near)
-    est, _ = make(scene, mislabel=(2, 1))
+    est, _ = make(scene, mislabel=(2, 1), alternative_choice=choice)
     found = est.estimate(pts).instances
     assert sorted(i.class_name for i in found) == ["bunny", "bunny", "duck"]
     for inst, dt, dr, cls in match(found, truth):
@@ -236,6 +238,8 @@ def test_passes_merge_votes_in_one_network_call(scene) -> None:
     assert all(m > 2 * a for m, a in zip(merged, alone, strict=True)), (merged, alone)
     with pytest.raises(ValueError, match="passes must be >= 1"):
         PostprocessConfig(passes=0)
+    with pytest.raises(ValueError, match="alternative_choice must be 'searched' or 'refined', got 'best'"):
+        PostprocessConfig(alternative_choice="best")
 
 
 def test_contract_errors(scene) -> None:

@@ -60,8 +60,26 @@ def test_depth_support_classifies_rays() -> None:
     assert s.score(violation_weight=2.0, samples=10) == pytest.approx((5 - 4) / 10)
     assert s.confirmed_fraction(violation_weight=2.0) == pytest.approx((5 - 4) / 11)
     assert DepthSupport(1, 0, 3, 0).confirmed_fraction(2.0) == 0.0
+    # Taken over at least min_facing samples: a sliver of 11 facing samples is no full confirmation.
+    assert DepthSupport(11, 0, 0, 0).confirmed_fraction(2.0) == 1.0
+    assert DepthSupport(11, 0, 0, 0).confirmed_fraction(2.0, min_facing=44.0) == pytest.approx(0.25)
+    assert DepthSupport(50, 0, 0, 0).confirmed_fraction(2.0, min_facing=44.0) == 1.0
     with pytest.raises(ValueError, match=r"\(S, 3\)"):
         depth_support(rays, np.zeros((4, 2)), 0.01)
+
+
+def test_typical_visible_side_against_an_edge_on_gear(catalog) -> None:
+    # The score's floor on the visible side (IcpConfig.score_view_fraction) rests on this: a gear seen
+    # edge-on shows a third of what a camera usually sees of it; seen face-on, most of it.
+    gear = SurfaceCache(2000).get(catalog.get("gear"))
+    typical = gear.typical_visible()
+    t = np.array([0.0, 0.0, 0.6])
+    edge_on = np.count_nonzero(gear.visible(axis_angle_to_matrix(np.array([np.pi / 2, 0.0, 0.0])), t))
+    face_on = np.count_nonzero(gear.visible(np.eye(3), t))
+    assert edge_on < 0.4 * typical < 0.5 * typical < 0.7 * typical < face_on <= typical
+    assert gear.typical_visible() == typical  # cached
+    with pytest.raises(ValueError, match=r"score_view_fraction must lie in \[0, 1\], got 1.5"):
+        IcpConfig(score_view_fraction=1.5)
 
 
 @pytest.mark.parametrize(

@@ -184,6 +184,42 @@ def test_init_from_starts_with_the_checkpoints_weights(tmp_path: Path, scenes: l
         train(_config(1), src, renamed, tmp_path / "renamed", progress=False, init_from=base.path)
 
 
+def test_init_from_another_sampler_size_keeps_the_pose_network(tmp_path: Path, scenes: list) -> None:
+    # The sampling ablation fine-tunes one pose network behind a learned sampler of another K: every
+    # tensor but the sampler's K x 3 output layer starts from the checkpoint, that layer from the data.
+    src = ListSource(scenes[:2])
+    base_cfg = _config(1)
+    train(base_cfg, src, CLASSES, tmp_path / "base", progress=False)
+    base = load_checkpoint(tmp_path / "base" / "checkpoints" / "last.pt")
+    k = base_cfg.model.num_samples // 2
+    smaller = TrainConfig.from_dict(
+        {**base_cfg.to_dict(), "model": {**base_cfg.model.to_dict(), "num_samples": k}}
+    )
+    lines: list[str] = []
+    train(smaller, src, CLASSES, tmp_path / "small", progress=False, init_from=base.path, log=lines.append)
+    assert any("restarted 2 tensors" in line for line in lines), lines
+    # One step from the checkpoint stays nearer to its pose weights than a fresh start does.
+    after = load_checkpoint(tmp_path / "small" / "checkpoints" / "last.pt")
+    assert after.model_state["sampler.out.bias"].shape == (3 * k,)
+    pose_keys = [name for name in base.model_state if not name.startswith("sampler.")]
+    assert pose_keys and all(after.model_state[n].shape == base.model_state[n].shape for n in pose_keys)
+    name = next(
+        n
+        for n in pose_keys
+        if base.model_state[n].dtype.is_floating_point and base.model_state[n].numel() > 8
+    )
+    fresh = load_checkpoint(train(smaller, src, CLASSES, tmp_path / "fresh", progress=False).last_checkpoint)
+    assert (after.model_state[name] - base.model_state[name]).abs().max() < (
+        after.model_state[name] - fresh.model_state[name]
+    ).abs().max()
+    deeper = {**base_cfg.model.to_dict(), "head_hidden": [8], "num_samples": k}
+    with pytest.raises(TrainError, match=r"differs from this run's in \['head_hidden'\]"):
+        train(
+            TrainConfig.from_dict({**base_cfg.to_dict(), "model": deeper}),
+            src, CLASSES, tmp_path / "deeper", progress=False, init_from=base.path,
+        )  # fmt: skip
+
+
 def test_cli_reports_user_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run")]) == 2
     assert "no such dataset directory" in capsys.readouterr().err
