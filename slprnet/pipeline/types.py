@@ -228,7 +228,7 @@ class IcpConfig:
     search_keep: int = 3
     depth_tolerance_factor: float = 0.02
     violation_weight: float = 2.0
-    score_view_fraction: float = 0.0
+    score_view_fraction: float = 0.5
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_view_fraction <= 1.0:
