@@ -16,10 +16,12 @@ feeds a network trained on learned samples, not what each sampler could reach wi
 With ``--finetune STEPS`` the comparison is also run the paper's way, scaled: for each sampler of
 ``--finetune-samplers`` (default: learned and FPS) and each K, the whole network (sampler and pose
 network, Eq. 11) is fine-tuned for ``STEPS`` steps behind that sampler at that K, starting from the same
-checkpoint (``slprnet train --init``; a learned sampler at another K keeps its encoder and restarts its
-``K x 3`` output layer from a real cloud), then evaluated with its own sampler. The K = 1024 fine-tunes
-are the control: they get the same extra steps as the other sizes. Runs go to ``runs/ablation/<sampler>_
-<K>/`` (resumable; a finished run is reused), their configs are derived from the checkpoint's own.
+checkpoint (``slprnet train --init``; a learned sampler at another K keeps its encoder and hidden layers
+and its ``K x 3`` output layer is resized from the trained one, ``LearnedSampler.resize_from``: restarted
+from a real cloud instead, 200 steps gave AP 0.222 at K = 512), then evaluated with its own sampler.
+The K = 1024 fine-tunes are the control: they get the same extra steps as the other sizes. Runs go to
+``runs/ablation/<sampler>_<K>/`` (resumable; a finished run is reused, and so is its evaluation when it is
+newer than the checkpoint), their configs are derived from the checkpoint's own.
 
 Output: ``benchmarks/model/reports/sampling/<sampler>_<K>[_ft]/`` (one ``slprnet eval`` report each) and
 ``benchmarks/model/reports/sampling_ablation.{json,md,png}``.
@@ -127,7 +129,11 @@ def finetuned_row(args: argparse.Namespace, slprnet: str, sampler: str, k: int) 
     train_s = time.perf_counter() - start
     out = REPORTS / "sampling" / f"{sampler}_{k}_ft"
     start = time.perf_counter()
-    report = evaluate(args, slprnet, last, out, [])
+    previous = out / "report.json"
+    if done and previous.exists() and previous.stat().st_mtime > last.stat().st_mtime:
+        report = json.loads(previous.read_text())  # this checkpoint was already evaluated
+    else:
+        report = evaluate(args, slprnet, last, out, [])
     row = {
         "sampler": sampler,
         "points": k,

@@ -129,6 +129,46 @@ class LearnedSampler(nn.Module):
         pick = torch.randperm(points.shape[1], generator=generator)[: self.num_samples]
         self.out.bias.copy_(norm[0, pick.to(points.device)].reshape(-1))
 
+    @torch.no_grad()
+    def resize_from(
+        self, weight: torch.Tensor, bias: torch.Tensor, generator: torch.Generator | None = None
+    ) -> None:
+        """Warm start from a trained sampler's output layer at another ``k`` (the sampling ablation).
+
+        The output layer decodes ``3 k`` numbers, three per generated point, so a sampler trained at
+        ``k0`` has one row triple per point it learned to place. To ``k < k0``: the triples of ``k`` of
+        those points spread by farthest point sampling over their bias positions (the sampler's mean
+        layout); to ``k > k0``: every point repeated, the copies' biases nudged apart (0.01 in normalised
+        units) so that matching sends them to distinct input points. The encoder and hidden layers are
+        the trained ones, so the new sampler starts where the old one was instead of from scratch.
+
+        Args:
+            weight: ``[3 k0, F]`` the trained ``out.weight`` (``F`` this sampler's last hidden width).
+            bias: ``[3 k0]`` the trained ``out.bias``.
+            generator: randomness of the nudges.
+        """
+        if weight.dim() != 2 or weight.shape[1] != self.out.in_features or weight.shape[0] % 3:
+            raise ValueError(
+                f"resize_from needs weight [3 k0, {self.out.in_features}], got {tuple(weight.shape)}"
+            )
+        k0 = weight.shape[0] // 3
+        if bias.shape != (3 * k0,):
+            raise ValueError(f"resize_from needs bias [{3 * k0}], got {tuple(bias.shape)}")
+        w = weight.reshape(k0, 3, -1).to(self.out.weight)
+        b = bias.reshape(k0, 3).to(self.out.bias)
+        k = self.num_samples
+        if k <= k0:
+            pick = farthest_point_sample(b[None], k)[0]
+            w, b = w[pick], b[pick]
+        else:
+            rep = -(-k // k0)
+            w = w.repeat(rep, 1, 1)[:k]
+            noise = torch.randn(rep * k0, 3, generator=generator).to(b) * 0.01
+            noise[:k0] = 0.0  # the first copy of every point stays where it was trained
+            b = (b.repeat(rep, 1) + noise)[:k]
+        self.out.weight.copy_(w.reshape(3 * k, -1))
+        self.out.bias.copy_(b.reshape(3 * k))
+
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """Generate ``k`` points.
 

@@ -397,7 +397,10 @@ def refine_search(
     unleashed = replace(config, max_rotation_deg=180.0, max_translation_factor=config.search_crop_factor)
     best: tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None = None
     best_score = -np.inf
+    lead = outcome.candidates[0].score if outcome.candidates else 0.0
     for cand in outcome.candidates:
+        if lead > 0 and cand.score < config.refine_score_ratio * lead:
+            break  # candidates are sorted best first
         R1, t1, refinement = refine_pose(scene, cand.R, cand.t, surface, diameter_m, symmetry, unleashed)
         visible = surface.points[surface.visible(R1, t1, config.facing_cos)]
         support = depth_support(outcome.rays, visible @ R1.T + t1, outcome.tolerance_m)

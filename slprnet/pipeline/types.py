@@ -192,6 +192,9 @@ class IcpConfig:
             the part's radius 0.5 plus the network's translation error).
         search_voxel_factor: voxel size the searched scene points are thinned to.
         search_keep: best search results refined coarse-to-fine; the best after refinement is returned.
+        refine_score_ratio: of those, only the ones whose search score reaches this fraction of the best
+            one's are refined (the refinement's generalized ICP is the costliest step of the pipeline; a
+            candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``.
         depth_tolerance_factor: depth difference still counted as the same surface in the depth test
             (floored at ``min_distance_m``).
         violation_weight: weight of a model sample the camera sees through, against one that matches.
@@ -226,6 +229,7 @@ class IcpConfig:
     search_crop_factor: float = 0.8
     search_voxel_factor: float = 0.02
     search_keep: int = 3
+    refine_score_ratio: float = 0.0
     depth_tolerance_factor: float = 0.02
     violation_weight: float = 2.0
     score_view_fraction: float = 0.5
@@ -257,6 +261,8 @@ class IcpConfig:
             )
         if self.search_keep < 1:
             raise ValueError(f"search_keep must be >= 1, got {self.search_keep}")
+        if not 0.0 <= self.refine_score_ratio <= 1.0:
+            raise ValueError(f"refine_score_ratio must lie in [0, 1], got {self.refine_score_ratio}")
 
 
 @dataclass(frozen=True)

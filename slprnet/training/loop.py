@@ -276,9 +276,23 @@ def train(
         say(f"resumed from {last_path} at step {step}")
     elif initial is not None:
         restarted = _load_matching(model, initial.model_state)
+        resized = (
+            model.sampler is not None
+            and "sampler.out.weight" in restarted
+            and initial.model_config.sampler == "learned"
+            and initial.model_state["sampler.out.weight"].shape[1] == model.sampler.out.in_features
+        )
+        if resized:
+            assert model.sampler is not None
+            model.sampler.resize_from(
+                initial.model_state["sampler.out.weight"],
+                initial.model_state["sampler.out.bias"],
+                torch.Generator().manual_seed(loop.seed),
+            )
         say(
             f"initialised the network from {init_from} (trained {initial.step} steps there)"
             + (f"; restarted {len(restarted)} tensors of another shape or sampler" if restarted else "")
+            + (f"; its sampler's output layer resized to K = {config.model.num_samples}" if resized else "")
         )
 
     batcher = SampleBatcher(
@@ -318,10 +332,7 @@ def train(
             path,
         )
 
-    sampler_is_new = initial is not None and (
-        initial.model_config.sampler != config.model.sampler
-        or initial.model_config.num_samples != config.model.num_samples
-    )
+    sampler_is_new = initial is not None and initial.model_config.sampler != config.model.sampler
     if resumed is None and (initial is None or sampler_is_new) and model.sampler is not None:
         model.sampler.init_from_points(
             batcher.batch(0, 0)["points"].to(dev), torch.Generator().manual_seed(loop.seed)

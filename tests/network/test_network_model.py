@@ -12,7 +12,7 @@ from slprnet.network.losses import LossConfig, slpr_losses
 from slprnet.network.model import SLPRNet, SLPRNetConfig
 from slprnet.network.ops import gather_points
 from slprnet.network.pointnet2 import PointNet2, PointNet2Config
-from slprnet.network.sampler import LearnedSampler, geometric_sample, normal_variation
+from slprnet.network.sampler import LearnedSampler, geometric_sample, normal_variation, normalize_cloud
 from slprnet.network.symmetry import SymmetryTable
 
 torch.set_num_threads(1)
@@ -92,6 +92,32 @@ def test_learned_sampler_shapes_and_gradient() -> None:
     assert gen.shape == (3, 16, 3)
     gen.sum().backward()
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in sampler.parameters())
+
+
+def test_learned_sampler_resizes_from_a_trained_one() -> None:
+    # The sampling ablation's warm start at another K: same encoder and hidden layers, the output triples
+    # of a subset of the trained points (K smaller) or of all of them, repeated and nudged (K larger).
+    torch.manual_seed(0)
+    trained = LearnedSampler(8, (8, 16), (16,)).eval()
+    cloud = torch.randn(2, 64, 3)
+    before = trained(cloud)
+    for k in (4, 12):
+        resized = LearnedSampler(k, (8, 16), (16,))
+        state = {n: v for n, v in trained.state_dict().items() if not n.startswith("out.")}
+        resized.load_state_dict(state, strict=False)
+        resized.resize_from(trained.out.weight, trained.out.bias, torch.Generator().manual_seed(1))
+        after = resized.eval()(cloud)
+        assert after.shape == (2, k, 3)
+        # Each new point is one of the trained points (K smaller), or a copy within the nudge (K larger).
+        gap = torch.cdist(after, before).amin(dim=2)
+        scale = normalize_cloud(cloud)[2].max()
+        assert gap.max() < (1e-5 if k < 8 else 0.06 * float(scale)), (k, gap.max())
+        if k < 8:
+            assert len({tuple(p) for p in after[0].round(decimals=5).tolist()}) == k  # distinct points
+        else:
+            assert torch.allclose(after[:, :8], before, atol=1e-5)
+    with pytest.raises(ValueError, match=r"resize_from needs weight \[3 k0, 16\], got \(8, 16\)"):
+        LearnedSampler(4, (8, 16), (16,)).resize_from(torch.zeros(8, 16), torch.zeros(8))
 
 
 def test_pointnet2_shapes_and_gradient() -> None:

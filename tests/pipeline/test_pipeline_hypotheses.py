@@ -110,6 +110,43 @@ def test_search_recovers_a_pose_icp_alone_cannot(catalog, name: str, turn_deg: f
     assert pose_distance(R1, t1, R_true, t_true, obj.Lambda, obj.symmetry) > 0.1 * obj.diameter_m
 
 
+def test_refinement_skips_candidates_far_behind(catalog, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``refine_score_ratio``: candidates whose search score trails the best one's are not refined (the
+    real refinement runs; it is only counted), and the best pose is still found."""
+    from slprnet.pipeline import hypotheses
+
+    obj = catalog.get("bunny")
+    R_true = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
+    t_true = np.array([0.01, -0.02, 0.6])
+    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
+    scene = SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
+    surface = SurfaceCache(2000).get(obj)
+    R0 = axis_angle_to_matrix(np.array([0.0, 150.0 / 180.0 * np.pi, 0.0])) @ R_true
+    calls: list[int] = []
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return refine_pose(*args, **kwargs)
+
+    monkeypatch.setattr(hypotheses, "refine_pose", counted)
+    found = {}
+    for ratio in (0.0, 1.0):
+        calls.clear()
+        config = IcpConfig(refine_score_ratio=ratio)
+        outcome = hypotheses.search_instance(scene, R0, t_true, surface, obj.diameter_m, obj.symmetry, config)
+        assert outcome is not None and len(outcome.candidates) == config.search_keep
+        result = hypotheses.refine_search(scene, outcome, surface, obj.diameter_m, obj.symmetry, config)
+        assert result is not None
+        lead = outcome.candidates[0].score
+        expected = sum(c.score >= ratio * lead for c in outcome.candidates)
+        d = pose_distance(result[0], result[1], R_true, t_true, obj.Lambda, obj.symmetry)
+        found[ratio] = (len(calls), expected, d)
+    assert found[0.0][:2] == (3, 3) and found[1.0][0] == found[1.0][1] < 3, found
+    assert found[1.0][2] < 0.1 * obj.diameter_m, found
+    with pytest.raises(ValueError, match="refine_score_ratio must lie in"):
+        IcpConfig(refine_score_ratio=-0.1)
+
+
 def test_search_gives_up_on_an_empty_neighbourhood(bunny) -> None:
     scene = SceneCloud(np.array([[0.0, 0.0, 1.0], [0.001, 0.0, 1.0]]))
     surface = SurfaceCache(2000).get(bunny)

@@ -186,7 +186,8 @@ def test_init_from_starts_with_the_checkpoints_weights(tmp_path: Path, scenes: l
 
 def test_init_from_another_sampler_size_keeps_the_pose_network(tmp_path: Path, scenes: list) -> None:
     # The sampling ablation fine-tunes one pose network behind a learned sampler of another K: every
-    # tensor but the sampler's K x 3 output layer starts from the checkpoint, that layer from the data.
+    # tensor but the sampler's K x 3 output layer loads as it is, that layer is resized from the trained
+    # one (LearnedSampler.resize_from).
     src = ListSource(scenes[:2])
     base_cfg = _config(1)
     train(base_cfg, src, CLASSES, tmp_path / "base", progress=False)
@@ -197,7 +198,7 @@ def test_init_from_another_sampler_size_keeps_the_pose_network(tmp_path: Path, s
     )
     lines: list[str] = []
     train(smaller, src, CLASSES, tmp_path / "small", progress=False, init_from=base.path, log=lines.append)
-    assert any("restarted 2 tensors" in line for line in lines), lines
+    assert any("restarted 2 tensors" in line and f"resized to K = {k}" in line for line in lines), lines
     # One step from the checkpoint stays nearer to its pose weights than a fresh start does.
     after = load_checkpoint(tmp_path / "small" / "checkpoints" / "last.pt")
     assert after.model_state["sampler.out.bias"].shape == (3 * k,)
