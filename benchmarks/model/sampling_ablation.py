@@ -212,11 +212,12 @@ def write_markdown(summary: dict, path: Path) -> None:
             "sampler at each K (`runs/ablation/<sampler>_<K>`), evaluated with that sampler.",
             "",
             *_table(tuned, samplers),
-            "",
-            "Training wall time (s): " + ", ".join(
-                f"{r['sampler']}@{r['points']} {r['train_wall_s']}" for r in tuned if r.get("train_wall_s")
-            ),
-        ]  # fmt: skip
+        ]
+        trained = [r for r in tuned if r.get("train_wall_s")]
+        if trained:
+            lines += ["", "Training wall time (s): " + ", ".join(
+                f"{r['sampler']}@{r['points']} {r['train_wall_s']}" for r in trained
+            )]  # fmt: skip
     lines += ["", "Seconds per bin: " + ", ".join(
         f"{r['sampler']}@{r['points']}{' ft' if r.get('finetuned_steps') else ''} "
         f"{r['seconds_per_scene']:.1f}"
