@@ -194,7 +194,10 @@ class IcpConfig:
         search_keep: best search results refined coarse-to-fine; the best after refinement is returned.
         refine_score_ratio: of those, only the ones whose search score reaches this fraction of the best
             one's are refined (the refinement's generalized ICP is the costliest step of the pipeline; a
-            candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``.
+            candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``. First
+            10 hard test_mixed bins, one pass (``benchmarks/model/sweep_search.py``): 0.9 gives AP 0.438 vs
+            0.439 at 11.2 vs 12.4 s per bin (-9 %); off by default so that the committed demo and card
+            figures stay reproducible, a candidate for the next default.
         depth_tolerance_factor: depth difference still counted as the same surface in the depth test
             (floored at ``min_distance_m``).
         violation_weight: weight of a model sample the camera sees through, against one that matches.
