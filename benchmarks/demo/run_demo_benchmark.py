@@ -113,10 +113,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parts", default="8-10", help="parts per bin, N or MIN-MAX")
     parser.add_argument("--objects", help="comma-separated classes (default: the model's)")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "demo" / "results")
+    parser.add_argument(
+        "--picker",
+        default="{}",
+        help="PickerConfig fields to change, JSON: grasp settings side by side",
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     from slprnet.demo.episode import DemoConfig, ServicePoses, SimulatedPoses, run_episode
+    from slprnet.demo.picking import PickerConfig
+
+    try:
+        changes = json.loads(args.picker)
+        picker = PickerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()})
+    except (json.JSONDecodeError, TypeError, AttributeError) as exc:
+        parser.error(f"--picker: expected a JSON object of PickerConfig fields ({exc})")
 
     lo, _, hi = args.parts.partition("-")
     n_parts = (int(lo), int(hi or lo))
@@ -131,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
             start = time.perf_counter()
             config = DemoConfig(picks=args.picks_per_episode, seed=seed, objects=objects, n_parts=n_parts)
-            report = run_episode(poses, out / f"seed_{seed:02d}", config)
+            report = run_episode(poses, out / f"seed_{seed:02d}", config, picker_config=picker)
             reports.append(report)
             print(
                 f"seed {seed}: {report['successes']}/{report['picks']} picks ok,"

@@ -51,8 +51,10 @@ class PickerConfig:
         approach_m: pre-grasp distance back along the approach.
         lift_z_m: tcp height (world) the part is lifted to before the transfer.
         opening_margin_m: the fingers open this much wider than the part, when the stroke allows (6 mm
-            a side: poses are within 1-2 mm; robot stack only, first 8 seeds of five classes: 21 of 23
-            picks with 22 mm, 27 of 28 with 12 mm, the narrower fingers fitting between more neighbours).
+            a side: poses are within 1-2 mm; ``benchmarks/demo/run_demo_benchmark.py --robot-stack-only
+            --objects bunny,candlestick,gear,brick,bracket --min-picks 1000 --max-seeds 8 [--picker
+            '{"opening_margin_m": 0.022}']``: 21 of 23 picks with 22 mm, 28 of 29 with 12 mm, the
+            narrower fingers fitting between more neighbours).
         min_margin_m: the least extra opening a grasp needs (wider parts are not grasped that way).
         min_top_down: cosine of the largest approach tilt from vertical.
         shallower_steps_m: tcp shifts back along the approach tried when the fingers would hit
