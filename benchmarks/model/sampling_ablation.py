@@ -85,8 +85,9 @@ def main() -> None:
     for row in fed_rows(args, slprnet):
         add(row)
     if args.finetune > 0:
-        for sampler in args.finetune_samplers:
-            for k in args.sizes:
+        # K outer, in the order given: a run cut short still has whole rows of the table.
+        for k in args.sizes:
+            for sampler in args.finetune_samplers:
                 add(finetuned_row(args, slprnet, sampler, k))
 
 

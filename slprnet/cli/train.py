@@ -1,8 +1,8 @@
 """``slprnet train``: train SLPRNet on generated scene datasets.
 
-    slprnet train --data DIR --out RUN [--config FILE|NAME] [--resume] [--init CKPT] [--val-data DIR]
-                  [--device cpu|cuda] [--max-steps N] [--stop-after N] [--seed N] [--threads N]
-                  [--no-progress] [--json]
+    slprnet train --data DIR --out RUN [--config FILE|NAME] [--resume] [--init CKPT [--init-sampler CKPT]]
+                  [--val-data DIR] [--device cpu|cuda] [--max-steps N] [--stop-after N] [--seed N]
+                  [--threads N] [--no-progress] [--json]
 
 ``--config`` takes a JSON file or the name of a shipped config (``smoke``, ``default``; default
 ``default``). With ``--resume`` and no ``--config`` the run's own config is used. ``--max-steps``
@@ -45,6 +45,12 @@ def register(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         help="start from this checkpoint's network weights (fine-tuning; fresh optimiser and schedule)",
+    )
+    parser.add_argument(
+        "--init-sampler",
+        type=Path,
+        default=None,
+        help="with --init: take the learned sampler's weights from this checkpoint instead",
     )
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (default cpu)")
     parser.add_argument(
@@ -150,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
             log=log,
             stop_after=args.stop_after,
             init_from=args.init,
+            init_sampler_from=args.init_sampler,
         )
     except (FileExistsError, FileNotFoundError, CheckpointError, FloatingPointError, TrainError) as exc:
         raise CliError(str(exc)) from None

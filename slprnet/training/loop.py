@@ -126,12 +126,19 @@ def validate(
     return result
 
 
-def _write_run_config(run_dir: Path, config: TrainConfig, classes: ClassInfo, init_from: str | None) -> None:
+def _write_run_config(
+    run_dir: Path,
+    config: TrainConfig,
+    classes: ClassInfo,
+    init_from: str | None,
+    init_sampler_from: str | None,
+) -> None:
     data = {
         "config": config.to_dict(),
         "config_hash": config.hash(),
         "classes": classes.to_dict(),
         "init_from": init_from,
+        "init_sampler_from": init_sampler_from,
     }
     tmp = run_dir / ".config.json.tmp"
     tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n", encoding="utf-8")
@@ -156,6 +163,26 @@ def _load_matching(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> li
     return sorted(k for k in own if k not in usable)
 
 
+def _sampler_donor(path: str | Path, initial: Checkpoint | None, config: TrainConfig) -> Checkpoint:
+    """The checkpoint ``init_sampler_from`` names, checked to hold a learned sampler this run can load."""
+    if initial is None:
+        raise TrainError("init_sampler_from needs init_from (the pose network's weights come from there)")
+    if config.model.sampler != "learned":
+        raise TrainError(
+            f"init_sampler_from: this run's sampler is {config.model.sampler!r}; "
+            "only a learned sampler has weights"
+        )
+    donor = load_checkpoint(path)
+    if donor.model_config.sampler != "learned":
+        raise TrainError(f"{path}: its sampler is {donor.model_config.sampler!r}, not a learned one")
+    fields = ("num_points", "sampler_encoder", "sampler_decoder")
+    mine, theirs = config.model.to_dict(), donor.model_config.to_dict()
+    differ = [f for f in fields if mine[f] != theirs[f]]
+    if differ:
+        raise TrainError(f"{path}: its sampler differs from this run's in {differ}")
+    return donor
+
+
 def train(
     config: TrainConfig,
     train_source: SceneSource,
@@ -168,6 +195,7 @@ def train(
     log: Callable[[str], None] | None = None,
     stop_after: int | None = None,
     init_from: str | Path | None = None,
+    init_sampler_from: str | Path | None = None,
 ) -> TrainResult:
     """Train (or resume training) SLPRNet.
 
@@ -187,12 +215,18 @@ def train(
             schedule and the step count start afresh). Its classes and pose network must equal this run's;
             its sampler may differ in kind or ``num_samples`` (the tensors that no longer fit restart).
             Ignored on ``resume`` (the run's own checkpoint wins).
+        init_sampler_from: with ``init_from``, a checkpoint whose learned sampler replaces ``init_from``'s
+            sampler (resized when its ``K`` differs). A pose network trains ~25x faster per step behind a
+            classical sampler than behind the learned one (whose encoder and matching see all ``N`` input
+            points), so a long run behind random sampling can be joined to an already trained learned
+            sampler and fine-tuned end to end (``configs/shipped-v3*.json``).
 
     Raises:
         FileExistsError: ``run_dir`` already holds a run and ``resume`` is false.
         FileNotFoundError: ``resume`` without a ``last.pt``.
-        TrainError: the config or classes differ from the checkpoint's (or ``init_from``'s); CUDA asked for
-            but absent.
+        TrainError: the config or classes differ from the checkpoint's (or ``init_from``'s);
+            ``init_sampler_from`` without ``init_from``, or where this run's or that checkpoint's sampler is
+            not learned, or its sampler's encoder differs; CUDA asked for but absent.
         CheckpointError: ``last.pt`` is not a readable checkpoint.
         FloatingPointError: the loss became NaN or infinite.
     """
@@ -236,11 +270,17 @@ def train(
             raise TrainError(
                 f"{init_from}: classes {initial.class_names} differ from the data's {list(classes.names)}"
             )
+    # Where the sampler's weights come from: init_from's own, or another checkpoint's learned sampler.
+    sampler_origin = initial
+    if init_sampler_from is not None and resumed is None:
+        sampler_origin = _sampler_donor(init_sampler_from, initial, config)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     init_record = None if initial is None else str(init_from)
+    sampler_record = None if sampler_origin is initial else str(init_sampler_from)
     if resumed is not None and (run / "config.json").exists():
-        init_record = json.loads((run / "config.json").read_text(encoding="utf-8")).get("init_from")
-    _write_run_config(run, config, classes, init_record)
+        saved_run = json.loads((run / "config.json").read_text(encoding="utf-8"))
+        init_record, sampler_record = saved_run.get("init_from"), saved_run.get("init_sampler_from")
+    _write_run_config(run, config, classes, init_record, sampler_record)
     metrics_path = run / "metrics.jsonl"
 
     loop = config.train
@@ -275,22 +315,30 @@ def train(
             random.setstate(_python_state(resumed.rng["python"]))
         say(f"resumed from {last_path} at step {step}")
     elif initial is not None:
-        restarted = _load_matching(model, initial.model_state)
+        assert sampler_origin is not None
+        state = {k: v for k, v in initial.model_state.items() if not k.startswith("sampler.")}
+        state.update({k: v for k, v in sampler_origin.model_state.items() if k.startswith("sampler.")})
+        restarted = _load_matching(model, state)
         resized = (
             model.sampler is not None
             and "sampler.out.weight" in restarted
-            and initial.model_config.sampler == "learned"
-            and initial.model_state["sampler.out.weight"].shape[1] == model.sampler.out.in_features
+            and sampler_origin.model_config.sampler == "learned"
+            and state["sampler.out.weight"].shape[1] == model.sampler.out.in_features
         )
         if resized:
             assert model.sampler is not None
             model.sampler.resize_from(
-                initial.model_state["sampler.out.weight"],
-                initial.model_state["sampler.out.bias"],
+                state["sampler.out.weight"],
+                state["sampler.out.bias"],
                 torch.Generator().manual_seed(loop.seed),
             )
         say(
             f"initialised the network from {init_from} (trained {initial.step} steps there)"
+            + (
+                f"; its sampler from {init_sampler_from} (trained {sampler_origin.step} steps there)"
+                if sampler_origin is not initial
+                else ""
+            )
             + (f"; restarted {len(restarted)} tensors of another shape or sampler" if restarted else "")
             + (f"; its sampler's output layer resized to K = {config.model.num_samples}" if resized else "")
         )
@@ -332,7 +380,9 @@ def train(
             path,
         )
 
-    sampler_is_new = initial is not None and initial.model_config.sampler != config.model.sampler
+    sampler_is_new = (
+        sampler_origin is not None and sampler_origin.model_config.sampler != config.model.sampler
+    )
     if resumed is None and (initial is None or sampler_is_new) and model.sampler is not None:
         model.sampler.init_from_points(
             batcher.batch(0, 0)["points"].to(dev), torch.Generator().manual_seed(loop.seed)

@@ -221,6 +221,79 @@ def test_init_from_another_sampler_size_keeps_the_pose_network(tmp_path: Path, s
         )  # fmt: skip
 
 
+def test_init_sampler_joins_one_runs_pose_network_to_anothers_sampler(tmp_path: Path, scenes: list) -> None:
+    # The v0.3 recipe: a long pose-network run behind random sampling (no sampler weights), then the
+    # learned sampler of an earlier run in front of it. Every pose tensor comes from the first run,
+    # every sampler tensor from the second; nothing starts afresh.
+    src = ListSource(scenes[:2])
+    learned_cfg = _config(1)
+    train(learned_cfg, src, CLASSES, tmp_path / "learned", progress=False)
+    learned = load_checkpoint(tmp_path / "learned" / "checkpoints" / "last.pt")
+    random_cfg = TrainConfig.from_dict(
+        {**learned_cfg.to_dict(), "model": {**learned_cfg.model.to_dict(), "sampler": "random"}}
+    )
+    train(random_cfg, src, CLASSES, tmp_path / "pose", progress=False, init_from=learned.path)
+    pose = load_checkpoint(tmp_path / "pose" / "checkpoints" / "last.pt")
+    assert not any(k.startswith("sampler.") for k in pose.model_state)
+    lines: list[str] = []
+    tiny_lr = TrainConfig.from_dict(
+        {
+            **learned_cfg.to_dict(),
+            "optim": {**learned_cfg.to_dict()["optim"], "lr": 1e-12, "weight_decay": 0.0},
+        }
+    )
+    train(
+        tiny_lr, src, CLASSES, tmp_path / "joined", progress=False,
+        init_from=pose.path, init_sampler_from=learned.path, log=lines.append,
+    )  # fmt: skip
+    assert any(f"its sampler from {learned.path}" in line and "restarted" not in line for line in lines), (
+        lines
+    )
+    joined = load_checkpoint(tmp_path / "joined" / "checkpoints" / "last.pt")
+    for name, value in joined.model_state.items():
+        if not value.dtype.is_floating_point or "running_" in name:
+            continue  # batch-norm statistics move in a training-mode forward whatever the rate
+        origin = learned if name.startswith("sampler.") else pose
+        torch.testing.assert_close(value, origin.model_state[name], msg=name)
+    record = json.loads((tmp_path / "joined" / "config.json").read_text())
+    assert record["init_from"] == str(pose.path) and record["init_sampler_from"] == str(learned.path)
+    with pytest.raises(TrainError, match="needs init_from"):
+        train(learned_cfg, src, CLASSES, tmp_path / "a", progress=False, init_sampler_from=learned.path)
+    with pytest.raises(TrainError, match="not a learned one"):
+        train(
+            learned_cfg,
+            src,
+            CLASSES,
+            tmp_path / "b",
+            progress=False,
+            init_from=pose.path,
+            init_sampler_from=pose.path,
+        )
+    with pytest.raises(TrainError, match="only a learned sampler has weights"):
+        train(
+            random_cfg,
+            src,
+            CLASSES,
+            tmp_path / "c",
+            progress=False,
+            init_from=pose.path,
+            init_sampler_from=learned.path,
+        )
+    narrow = {**learned_cfg.model.to_dict(), "sampler_decoder": [16]}
+    train(
+        TrainConfig.from_dict({**learned_cfg.to_dict(), "model": narrow}),
+        src,
+        CLASSES,
+        tmp_path / "narrow",
+        progress=False,
+    )
+    with pytest.raises(TrainError, match=r"sampler differs from this run's in \['sampler_decoder'\]"):
+        train(
+            learned_cfg, src, CLASSES, tmp_path / "d", progress=False,
+            init_from=pose.path, init_sampler_from=tmp_path / "narrow" / "checkpoints" / "last.pt",
+        )  # fmt: skip
+
+
 def test_cli_reports_user_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run")]) == 2
     assert "no such dataset directory" in capsys.readouterr().err
