@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The recipe of the shipped model, end to end: data generation, training (1200 steps of shipped-v1, then
-# 2000 steps of shipped-v2 started from its weights), ONNX export with parity check, evaluation on the
-# held-out hard test splits, and the model card. Every figure of the model card and of
-# benchmarks/model/README.md comes from this script.
+# 2000 steps of shipped-v2 started from its weights, then 12000 steps of the pose network behind random
+# sampling and 300 steps of the whole network with shipped-v2's learned sampler in front: shipped-v3),
+# ONNX export with parity check, evaluation on the held-out hard test splits, and the model card. Every
+# figure of the model card and of benchmarks/model/README.md comes from this script.
 #
 #   bash benchmarks/model/ship_model.sh            # all steps
 #   STEPS="export eval" bash benchmarks/model/ship_model.sh   # some steps (data/runs already there)
@@ -12,10 +13,14 @@ SLPRNET=${SLPRNET:-.venv/bin/slprnet}
 OBJECTS=${OBJECTS:-bunny,candlestick,gear,brick,bracket}
 BASE_RUN=${BASE_RUN:-runs/shipped-v1}
 BASE_CONFIG=${BASE_CONFIG:-configs/shipped-v1.json}
-RUN=${RUN:-runs/shipped-v2}
-CONFIG=${CONFIG:-configs/shipped-v2.json}
-VERSION=${VERSION:-0.2.0}
-STEPS=${STEPS:-"data train finetune export eval"}
+V2_RUN=${V2_RUN:-runs/shipped-v2}
+V2_CONFIG=${V2_CONFIG:-configs/shipped-v2.json}
+POSE_RUN=${POSE_RUN:-runs/shipped-v3-pose}
+POSE_CONFIG=${POSE_CONFIG:-configs/shipped-v3-pose.json}
+RUN=${RUN:-runs/shipped-v3}
+CONFIG=${CONFIG:-configs/shipped-v3.json}
+VERSION=${VERSION:-0.3.0}
+STEPS=${STEPS:-"data train finetune pose join export eval"}
 ART=model_export/artifacts
 REPORTS=benchmarks/model/reports
 
@@ -39,8 +44,22 @@ fi
 
 if has finetune; then
   # A fresh cosine schedule from the base run's weights (also resumable with --resume).
+  "$SLPRNET" train --data data/train --val-data data/val_mixed --out "$V2_RUN" --config "$V2_CONFIG" \
+    --init "$BASE_RUN/checkpoints/last.pt" --threads 2 --no-progress --json > "$V2_RUN.summary.json"
+fi
+
+if has pose; then
+  # The pose network alone behind random sampling: a step costs ~1/17 of one behind the learned sampler
+  # (whose encoder and matching see all N points), so 12000 steps fit in ~55 min here.
+  "$SLPRNET" train --data data/train --val-data data/val_mixed --out "$POSE_RUN" --config "$POSE_CONFIG" \
+    --init "$V2_RUN/checkpoints/best.pt" --threads 2 --no-progress --json > "$POSE_RUN.summary.json"
+fi
+
+if has join; then
+  # That pose network behind shipped-v2's learned sampler, the whole network fine-tuned together (Eq. 11).
   "$SLPRNET" train --data data/train --val-data data/val_mixed --out "$RUN" --config "$CONFIG" \
-    --init "$BASE_RUN/checkpoints/last.pt" --threads 2 --no-progress --json > "$RUN.summary.json"
+    --init "$POSE_RUN/checkpoints/last.pt" --init-sampler "$V2_RUN/checkpoints/best.pt" --threads 2 \
+    --no-progress --json > "$RUN.summary.json"
 fi
 
 if has export; then
