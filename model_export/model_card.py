@@ -140,10 +140,13 @@ def _run_records(checkpoint: Checkpoint) -> dict[str, Any]:
     run_config = run / "config.json"
     if run_config.is_file():
         try:
-            # A fine-tuned run names the checkpoint its weights started from (slprnet train --init).
-            out["init_from"] = json.loads(run_config.read_text(encoding="utf-8")).get("init_from")
+            recorded = json.loads(run_config.read_text(encoding="utf-8"))
         except json.JSONDecodeError:
-            pass
+            recorded = {}
+        # A fine-tuned run names the checkpoint its weights started from (slprnet train --init), and the
+        # one its learned sampler came from when that was another (--init-sampler).
+        out["init_from"] = recorded.get("init_from")
+        out["init_sampler_from"] = recorded.get("init_sampler_from")
     if not metrics.is_file():
         return out
     last: dict[str, dict[str, Any]] = {}

@@ -9,7 +9,14 @@ from pathlib import Path
 import pytest
 from export_helpers import Exported
 
-from model_export.model_card import card_path_for, dataset_summary, eval_metrics, json_safe, read_card
+from model_export.model_card import (
+    _run_records,
+    card_path_for,
+    dataset_summary,
+    eval_metrics,
+    json_safe,
+    read_card,
+)
 from model_export.triton import TritonError, model_config_pbtxt, write_repository
 
 
@@ -46,6 +53,25 @@ def test_read_card(exported: Exported, tmp_path: Path) -> None:
     (tmp_path / "x.json").write_text("{}")
     with pytest.raises(ValueError, match="not an slprnet model card"):
         read_card(tmp_path / "x.json")
+
+
+def test_run_records_name_where_the_weights_and_the_sampler_came_from(tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    ckpt = SimpleNamespace(path=run / "checkpoints" / "last.pt")
+    (run / "config.json").write_text(
+        json.dumps({"init_from": "pose/last.pt", "init_sampler_from": "v2/best.pt"})
+    )
+    (run / "metrics.jsonl").write_text(
+        '{"kind": "train", "step": 3}\n{"kind": "val", "step": 3}\n{"kind": "tr'
+    )
+    records = _run_records(ckpt)  # type: ignore[arg-type]
+    assert records["init_from"] == "pose/last.pt" and records["init_sampler_from"] == "v2/best.pt"
+    assert records["last_train_record"] == {"kind": "train", "step": 3}
+    (run / "config.json").write_text(json.dumps({"init_from": None}))  # a run of an older version
+    assert _run_records(ckpt)["init_sampler_from"] is None  # type: ignore[arg-type]
 
 
 def test_config_pbtxt_shapes_and_parameters() -> None:
