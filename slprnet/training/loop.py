@@ -216,8 +216,8 @@ def train(
             its sampler may differ in kind or ``num_samples`` (the tensors that no longer fit restart).
             Ignored on ``resume`` (the run's own checkpoint wins).
         init_sampler_from: with ``init_from``, a checkpoint whose learned sampler replaces ``init_from``'s
-            sampler (resized when its ``K`` differs). A pose network trains ~25x faster per step behind a
-            classical sampler than behind the learned one (whose encoder and matching see all ``N`` input
+            sampler (resized when its ``K`` differs). A pose network trains ~17x faster per step behind
+            random sampling than behind the learned one (whose encoder and matching see all ``N`` input
             points), so a long run behind random sampling can be joined to an already trained learned
             sampler and fine-tuned end to end (``configs/shipped-v3*.json``).
 
@@ -226,7 +226,7 @@ def train(
         FileNotFoundError: ``resume`` without a ``last.pt``.
         TrainError: the config or classes differ from the checkpoint's (or ``init_from``'s);
             ``init_sampler_from`` without ``init_from``, or where this run's or that checkpoint's sampler is
-            not learned, or its sampler's encoder differs; CUDA asked for but absent.
+            not learned, or its sampler's layers differ; CUDA asked for but absent.
         CheckpointError: ``last.pt`` is not a readable checkpoint.
         FloatingPointError: the loss became NaN or infinite.
     """

@@ -259,26 +259,21 @@ def test_init_sampler_joins_one_runs_pose_network_to_anothers_sampler(tmp_path: 
     assert record["init_from"] == str(pose.path) and record["init_sampler_from"] == str(learned.path)
     with pytest.raises(TrainError, match="needs init_from"):
         train(learned_cfg, src, CLASSES, tmp_path / "a", progress=False, init_sampler_from=learned.path)
-    with pytest.raises(TrainError, match="not a learned one"):
-        train(
-            learned_cfg,
-            src,
-            CLASSES,
-            tmp_path / "b",
-            progress=False,
-            init_from=pose.path,
-            init_sampler_from=pose.path,
-        )
-    with pytest.raises(TrainError, match="only a learned sampler has weights"):
-        train(
-            random_cfg,
-            src,
-            CLASSES,
-            tmp_path / "c",
-            progress=False,
-            init_from=pose.path,
-            init_sampler_from=learned.path,
-        )
+    refused = [
+        (learned_cfg, pose.path, "not a learned one"),
+        (random_cfg, learned.path, "only a learned sampler has weights"),
+    ]
+    for i, (cfg, donor, message) in enumerate(refused):
+        with pytest.raises(TrainError, match=message):
+            train(
+                cfg,
+                src,
+                CLASSES,
+                tmp_path / f"r{i}",
+                progress=False,
+                init_from=pose.path,
+                init_sampler_from=donor,
+            )
     narrow = {**learned_cfg.model.to_dict(), "sampler_decoder": [16]}
     train(
         TrainConfig.from_dict({**learned_cfg.to_dict(), "model": narrow}),
