@@ -84,6 +84,7 @@ def model_info_from_checkpoint(checkpoint: Checkpoint, name: str | None, version
         k=int(cfg.num_samples),
         units="m",
         config_hash=str(checkpoint.config_hash),
+        input_roi=checkpoint.input_roi,
     )
 
 

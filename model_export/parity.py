@@ -259,8 +259,13 @@ def check_parity(
                 "replacement, and its repeated points tie in the distance TopK, which torch and "
                 "onnxruntime order differently"
             )
+    # Cropped as the pipeline crops them (the model's training crop), so the graph is checked on what
+    # it will be fed.
     sampled = np.stack(
-        [preprocess_points(c, info.n_points, seed=seed, min_points=min_points).sampled for c in clouds]
+        [
+            preprocess_points(c, info.n_points, roi=info.input_roi, seed=seed, min_points=min_points).sampled
+            for c in clouds
+        ]
     )
     parts: dict[str, list[np.ndarray]] = {"index_torch": [], "index_onnx": []}
     for k in CONTINUOUS:
@@ -370,6 +375,7 @@ def _metadata_failures(info: ModelInfo, ckpt: Checkpoint) -> list[str]:
         "n_points": ckpt.model_config.num_points,
         "k": ckpt.model_config.num_samples,
         "config_hash": ckpt.config_hash,
+        "input_roi": ckpt.input_roi,
     }
     found = info.to_dict()
     return [

@@ -15,10 +15,23 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from slprnet.pipeline.parallel import available_cpus
+from slprnet.pipeline.preprocess import validate_roi
 from slprnet.pipeline.types import IcpConfig, PostprocessConfig
 
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
 MB = 1024 * 1024
+
+
+def parse_roi_spec(text: str) -> list[float]:
+    """``"xmin,ymin,zmin,xmax,ymax,zmax"`` -> six floats (ValueError naming the problem)."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(
+            f"roi must be 'model', 'none' or six comma-separated numbers, got {text!r}"
+        ) from None
+    validate_roi(values)
+    return values
 
 
 def shipped_model_path() -> Path:
@@ -60,6 +73,10 @@ class Settings(BaseSettings):
             (1 turns it off: faster, and right for single-class bins; requests naming their classes get
             the same effect).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
+        default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
+            model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
+            ``none``, or six comma-separated numbers ``xmin,ymin,zmin,xmax,ymax,zmax`` (camera frame,
+            metres): set it to your bin's cavity when the camera sees more than the bin.
     """
 
     model_config = SettingsConfigDict(env_prefix="SLPRNET_", protected_namespaces=(), extra="ignore")
@@ -88,6 +105,22 @@ class Settings(BaseSettings):
         default=PostprocessConfig().alternative_class_prob, ge=0.0, le=1.0
     )
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
+    default_roi: str = "model"
+
+    @field_validator("default_roi")
+    @classmethod
+    def _roi_spec(cls, value: str) -> str:
+        value = value.strip().lower()
+        if value not in ("model", "none"):
+            parse_roi_spec(value)  # raises ValueError with the reason, which pydantic reports
+        return value
+
+    def default_roi_box(self) -> str | list[float] | None:
+        """``default_roi`` as :class:`~slprnet.pipeline.estimator.PoseEstimator` takes it: ``"model"``,
+        None or a box."""
+        if self.default_roi == "model":
+            return "model"
+        return None if self.default_roi == "none" else parse_roi_spec(self.default_roi)
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -1,13 +1,15 @@
 """Per-class rotation error of a checkpoint's network (no pose search, no ICP) against random rotations.
 
     python benchmarks/model/rotation_errors.py CKPT [--data data/val_mixed] [--scenes 10] [--sampler NAME]
+        [--roi model|bin|none]
 
 Over the sampled points of the first ``--scenes`` bins (each point labelled by the input point it was
 sampled from), the median rotation error of the predicted rotation under the class's symmetry
 (``slprnet.network.symmetry.rotation_error``: the axis angle for revolution objects), next to that of a
 uniformly random rotation per point: the chance level, which differs per class with its symmetry. The
 validation metric of ``slprnet train`` pools every class into one median, which hides a class that is
-learned among classes that are not.
+learned among classes that are not. Clouds are cropped as the checkpoint's training clouds were
+(``--roi model``), to the dataset's bin cavity (``bin``) or not at all (``none``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from slprnet.network.checkpoint import load_checkpoint
 from slprnet.network.losses import gather_targets
 from slprnet.network.symmetry import rotation_error
+from slprnet.scenes.container import dataset_bin_roi
 from slprnet.scenes.shard import load_dataset
 from slprnet.training.data import ClassInfo, SampleBatcher, ShardSource
 
@@ -35,6 +38,7 @@ def main() -> None:
     parser.add_argument("--sampler", default=None, help="feed the pose network from another sampler")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--roi", choices=("model", "bin", "none"), default="model")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     ckpt = load_checkpoint(args.checkpoint)
@@ -43,10 +47,15 @@ def main() -> None:
     table = classes.table()
     model = ckpt.build_model(sampler=args.sampler)
     source = ShardSource(dataset, list(range(min(args.scenes, len(dataset)))))
+    roi = None
+    if args.roi == "bin":
+        roi = dataset_bin_roi(dataset.manifest)
+    elif args.roi == "model" and ckpt.input_roi is not None:
+        roi = np.asarray(ckpt.input_roi).reshape(2, 3)
     net, chance, cls, vis, centre = [], [], [], [], []
     rng = np.random.default_rng(0)
     with torch.no_grad():
-        for batch in SampleBatcher(source, ckpt.model_config.num_points, 4, 1).eval_batches():
+        for batch in SampleBatcher(source, ckpt.model_config.num_points, 4, 1, roi=roi).eval_batches():
             out = model(batch["points"])
             tgt = gather_targets(
                 {k: batch[k] for k in ("class_id", "visibility", "R", "t")}, out["sample_index"]
@@ -78,7 +87,13 @@ def main() -> None:
     if args.json:
         print(
             json.dumps(
-                {"checkpoint": str(args.checkpoint), "sampler": args.sampler, "classes": rows}, indent=1
+                {
+                    "checkpoint": str(args.checkpoint),
+                    "sampler": args.sampler,
+                    "roi": args.roi,
+                    "classes": rows,
+                },
+                indent=1,
             )
         )
         return

@@ -275,7 +275,11 @@ class ClassInfo:
 
 @dataclasses.dataclass(frozen=True)
 class ModelInfo:
-    """The served model: classes, N (points per network input), K (sampled points), version."""
+    """The served model: classes, N (points per network input), K (sampled points), version.
+
+    ``default_roi`` is the camera-frame box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` the server crops a
+    frame sent without an roi to (the model's training crop, the bin's cavity), or None for no crop.
+    """
 
     name: str
     version: str
@@ -284,6 +288,7 @@ class ModelInfo:
     k: int
     config_hash: str
     classes: tuple[ClassInfo, ...]
+    default_roi: tuple[float, ...] | None = None
 
     @property
     def class_names(self) -> list[str]:
@@ -302,6 +307,9 @@ class ModelInfo:
                 ClassInfo(int(c["index"]), str(c["name"]), str(c["symmetry"]), float(c["diameter_m"]))
                 for c in data["classes"]
             ),
+            default_roi=None
+            if data.get("default_roi") is None
+            else tuple(float(v) for v in data["default_roi"]),
         )
 
     @classmethod
@@ -316,6 +324,16 @@ class ModelInfo:
             classes=tuple(
                 ClassInfo(int(c.index), c.name, c.symmetry, float(c.diameter_m)) for c in msg.classes
             ),
+            default_roi=(
+                msg.default_roi.min.x,
+                msg.default_roi.min.y,
+                msg.default_roi.min.z,
+                msg.default_roi.max.x,
+                msg.default_roi.max.y,
+                msg.default_roi.max.z,
+            )
+            if msg.HasField("default_roi")
+            else None,
         )
 
 

@@ -131,6 +131,12 @@ class ModelInfoResponse(BaseModel):
     n_points: int = Field(description="N, points per network input (clouds are resampled to it)")
     k: int = Field(description="K, sampled points with predictions")
     config_hash: str
+    default_roi: list[float] | None = Field(
+        default=None,
+        description="[xmin, ymin, zmin, xmax, ymax, zmax] camera-frame box (metres) that a cloud or depth "
+        "image sent without an roi is cropped to: the model's training crop (its bin's cavity) unless "
+        "SLPRNET_DEFAULT_ROI says otherwise; null: no crop",
+    )
     classes: list[ClassInfo]
 
 

@@ -165,6 +165,7 @@ class InferenceEngine:
                 [catalog.get(name) for name in info.class_names],
                 config,
                 workers=settings.pose_workers,
+                default_roi=settings.default_roi_box(),
             )
         except ValueError as exc:
             raise ModelUnavailable(f"model {path}: {exc}") from None
@@ -215,7 +216,8 @@ class InferenceEngine:
         return self.estimator.model_info
 
     def describe(self) -> dict[str, Any]:
-        """The model: name, version, units, N, K, config hash, classes (index, name, symmetry, diameter)."""
+        """The model: name, version, units, N, K, config hash, default crop, classes (index, name, symmetry,
+        diameter)."""
         info = self.model_info
         return {
             "name": info.name,
@@ -224,6 +226,9 @@ class InferenceEngine:
             "n_points": info.n_points,
             "k": info.k,
             "config_hash": info.config_hash,
+            "default_roi": None
+            if self.estimator.default_roi is None
+            else self.estimator.default_roi.reshape(-1).tolist(),
             "classes": [
                 {
                     "index": c.index,

@@ -77,6 +77,8 @@ def response_to_proto(response: PoseResponse) -> Any:
 
 def model_info_to_proto(info: ModelInfoResponse) -> Any:
     """:class:`ModelInfoResponse` -> ``ModelInfo``."""
+    roi = info.default_roi or [0.0] * 6
+    lo, hi = roi[:3], roi[3:]
     return pb.ModelInfo(
         name=info.name,
         version=info.version,
@@ -85,4 +87,7 @@ def model_info_to_proto(info: ModelInfoResponse) -> Any:
         k=info.k,
         config_hash=info.config_hash,
         classes=[pb.ClassInfo(**c.model_dump()) for c in info.classes],
+        default_roi=None
+        if info.default_roi is None
+        else pb.Box(min=pb.Vector3(x=lo[0], y=lo[1], z=lo[2]), max=pb.Vector3(x=hi[0], y=hi[1], z=hi[2])),
     )

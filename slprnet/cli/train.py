@@ -80,6 +80,35 @@ def _load(path: Path, what: str) -> Any:
         raise CliError(f"{what}: {exc}") from None
 
 
+def _resolve_bin_roi(config: Any, dataset: Any, path: Path, flag: str) -> Any:
+    """``config`` with ``data.roi = "bin"`` replaced by the dataset's bin cavity (camera frame)."""
+    from dataclasses import replace
+
+    from slprnet.scenes.container import dataset_bin_roi
+
+    try:
+        box = dataset_bin_roi(dataset.manifest)
+    except ValueError as exc:
+        raise CliError(f"{flag} {path}: data.roi 'bin': {exc}") from None
+    return replace(config, data=replace(config.data, roi=tuple(float(v) for v in box.reshape(-1))))
+
+
+def _check_same_roi(config: Any, dataset: Any, path: Path) -> None:
+    import numpy as np
+
+    from slprnet.scenes.container import dataset_bin_roi
+
+    try:
+        box = dataset_bin_roi(dataset.manifest)
+    except ValueError:
+        return  # a dataset without a bin: the configured box is all there is
+    if not np.allclose(box.reshape(-1), config.data.roi_box().reshape(-1), atol=1e-6):
+        raise CliError(
+            f"--val-data {path}: its bin cavity {box.round(4).tolist()} differs from the training crop "
+            f"{np.asarray(config.data.roi).round(4).tolist()}"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     """Handler of ``slprnet train``."""
     import torch
@@ -119,10 +148,15 @@ def run(args: argparse.Namespace) -> int:
         classes.table()  # symmetries and Lambda must parse before hours of training
     except ValueError as exc:
         raise CliError(f"--data {args.data}: {exc}") from None
+    if config.data.roi == "bin":
+        config = _resolve_bin_roi(config, dataset, args.data, "--data")
     source = ShardSource(dataset, cache=config.data.cache_scenes)
     val_source = None
     if args.val_data is not None:
         val_ds = _load(args.val_data, "--val-data")
+        if config.data.roi is not None:
+            # Validation on a differently framed bin would measure another task than the one trained.
+            _check_same_roi(config, val_ds, args.val_data)
         try:
             val_classes = ClassInfo.from_manifest(val_ds.manifest)
         except ValueError as exc:

@@ -152,7 +152,11 @@ class ServicePoses:
     def __call__(self, capture: Capture, frame_id: str) -> Perception:
         start = time.perf_counter()
         result = self.client.estimate_depth(
-            capture.depth, capture.intrinsics_dict(), capture.depth_scale, frame_id=frame_id
+            capture.depth,
+            capture.intrinsics_dict(),
+            capture.depth_scale,
+            frame_id=frame_id,
+            roi=None if capture.bin_roi is None else capture.bin_roi.reshape(-1).tolist(),
         )
         latency = (time.perf_counter() - start) * 1000.0
         parts, dets = [], []

@@ -89,6 +89,8 @@ class Capture:
         T_world_camera: ``(4, 4)`` camera pose.
         truth: ``(part, T_camera_object (4, 4))`` of every part the camera could see (never sent to the
             service; used to score the estimates and to draw the pictures).
+        bin_roi: ``(2, 3)`` the bin's cavity in the camera frame (:meth:`BinSpec.interior_roi`): what an
+            integrator measures once when calibrating the cell and sends with every frame as its ``roi``.
     """
 
     depth: npt.NDArray[np.uint16]
@@ -96,6 +98,7 @@ class Capture:
     intrinsics: CameraIntrinsics
     T_world_camera: FloatArray
     truth: list[tuple[Part, FloatArray]]
+    bin_roi: FloatArray | None = None
 
     def intrinsics_dict(self) -> dict[str, float]:
         k = self.intrinsics
@@ -324,6 +327,7 @@ class BinPickingCell:
             intrinsics=cfg.intrinsics,
             T_world_camera=self.T_world_camera.copy(),
             truth=list(zip(seen, poses, strict=True)),
+            bin_roi=self.bin.interior_roi(self.T_world_camera),
         )
 
     def _over_bin(self, part: Part) -> bool:

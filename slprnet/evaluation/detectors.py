@@ -74,6 +74,7 @@ def load_estimator(
             n_points=int(meta["num_points"]),
             k=int(meta["num_samples"]),
             config_hash=str(meta["config_hash"]),
+            input_roi=meta["input_roi"],
         )
     catalog = load_catalog()
     return PoseEstimator(runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads)
@@ -101,6 +102,10 @@ class SlprnetDetector:
             # An ONNX model has the learned sampler fused in.
             "sampler": str(getattr(self.estimator.runner, "sampler", "learned")),
             "points": self.estimator.model_info.k,
+            # The crop of every frame (the model's training crop): what the network and ICP saw.
+            "roi": None
+            if self.estimator.default_roi is None
+            else self.estimator.default_roi.reshape(-1).tolist(),
         }
 
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:

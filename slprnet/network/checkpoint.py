@@ -69,6 +69,13 @@ class Checkpoint:
     def num_classes(self) -> int:
         return len(self.class_names)
 
+    @property
+    def input_roi(self) -> tuple[float, ...] | None:
+        """The box ``[xmin, ymin, zmin, xmax, ymax, zmax]`` (camera frame) the training clouds were
+        cropped to (``data.roi`` of the run's config), or None."""
+        roi = self.config.get("data", {}).get("roi")
+        return None if roi is None or isinstance(roi, str) else tuple(float(v) for v in roi)
+
     def build_model(
         self,
         device: torch.device | str = "cpu",

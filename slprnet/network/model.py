@@ -134,6 +134,29 @@ class SLPRNet(nn.Module):
             self.sampler = LearnedSampler(config.num_samples, config.sampler_encoder, config.sampler_decoder)
         self.backbone = PointNet2(config.pointnet2)
         self.heads = PoseHeads(self.backbone.feature_dim, num_classes, config.head_hidden, config.rotation)
+        self.sampler_frozen = False
+
+    def freeze_sampler(self) -> None:
+        """Fix the learned sampler: no gradients, its batch-norm statistics kept (it stays in eval mode),
+        and its forward pass run without autograd, so a training step costs about what one behind random
+        sampling does while the pose network learns on the learned sampler's points.
+
+        Raises:
+            ValueError: the model has no learned sampler.
+        """
+        if self.sampler is None:
+            raise ValueError(
+                f"freeze_sampler needs the learned sampler, this model samples {self.config.sampler!r}"
+            )
+        self.sampler.requires_grad_(False)
+        self.sampler.eval()
+        self.sampler_frozen = True
+
+    def train(self, mode: bool = True) -> SLPRNet:
+        super().train(mode)
+        if self.sampler_frozen and self.sampler is not None:
+            self.sampler.eval()
+        return self
 
     def forward(self, points: torch.Tensor, return_aux: bool = False) -> dict[str, torch.Tensor]:
         """Run the network.
@@ -151,12 +174,15 @@ class SLPRNet(nn.Module):
         k = self.config.num_samples
         extra: dict[str, torch.Tensor] = {}
         if self.sampler is not None:
-            generated = self.sampler(points)
+            with torch.set_grad_enabled(torch.is_grad_enabled() and not self.sampler_frozen):
+                generated = self.sampler(points)
             dist = square_distance(generated.detach(), points)
             index, nearest = match_from_distance(dist, self.config.match_candidates, self.config.match_rounds)
             matched = gather_points(points, index)
             pose_points, label_index = matched, index
-            if self.training or return_aux:
+            # A frozen sampler's losses are constants: their nearest pairs (an argmin over N x K
+            # distances) would cost a quarter of the step and teach nothing. Validation still reports them.
+            if return_aux or (self.training and not self.sampler_frozen):
                 extra["generated"] = generated
                 extra["nearest_input"] = nearest
                 extra["nearest_generated"] = dist.argmin(dim=1)

@@ -68,7 +68,7 @@ class TorchRunner:
 
     @property
     def info(self) -> dict[str, Any]:
-        """Classes, symmetries, Lambda, diameters, N, K and the config hash."""
+        """Classes, symmetries, Lambda, diameters, N, K, the config hash and the training crop."""
         c = self.checkpoint
         return {
             "class_names": self.class_names,
@@ -78,6 +78,7 @@ class TorchRunner:
             "num_points": self.num_points,
             "num_samples": self.num_samples,
             "config_hash": c.config_hash,
+            "input_roi": c.input_roi,
         }
 
     def __call__(self, points: np.ndarray) -> dict[str, np.ndarray]:

@@ -37,6 +37,7 @@ from slprnet.pipeline.preprocess import (
     depth_to_points,
     preprocess_points,
     resample_indices,
+    validate_roi,
 )
 from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, refine_pose
 from slprnet.pipeline.types import (
@@ -116,6 +117,9 @@ class PoseEstimator:
         config: thresholds (defaults: :class:`PostprocessConfig`).
         workers: threads that refine a frame's instances side by side (0: the CPUs this process may use;
             see :mod:`~slprnet.pipeline.parallel`).
+        default_roi: the crop of a cloud whose options name no ROI: ``"model"`` (the box the model's
+            training clouds were cropped to, :attr:`ModelInfo.input_roi`, or none), ``None`` (no crop),
+            or a box (see :func:`~slprnet.pipeline.preprocess.validate_roi`).
 
     Raises:
         ValueError: an object of a model class is missing.
@@ -128,9 +132,15 @@ class PoseEstimator:
         objects: Mapping[str, ObjectSpec] | Sequence[ObjectSpec],
         config: PostprocessConfig | None = None,
         workers: int = 0,
+        default_roi: Any = "model",
     ) -> None:
         self.runner = runner
         self.model_info = model_info
+        if isinstance(default_roi, str):
+            if default_roi != "model":
+                raise ValueError(f"default_roi must be 'model', None or a box, got {default_roi!r}")
+            default_roi = model_info.input_roi
+        self.default_roi: np.ndarray | None = None if default_roi is None else validate_roi(default_roi)
         self.config = config if config is not None else PostprocessConfig()
         by_name = dict(objects) if isinstance(objects, Mapping) else {obj.name: obj for obj in objects}
         missing = [name for name in model_info.class_names if name not in by_name]
@@ -209,7 +219,7 @@ class PoseEstimator:
                 preprocess_points(
                     cloud,
                     self.model_info.n_points,
-                    roi=o.roi,
+                    roi=o.roi if o.roi is not None else self.default_roi,
                     max_depth=o.max_depth,
                     seed=self.config.resample_seed,
                     min_points=self.config.min_points,

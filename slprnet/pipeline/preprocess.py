@@ -87,6 +87,19 @@ def validate_roi(roi: np.ndarray | tuple | list) -> np.ndarray:
     return box
 
 
+def roi_mask(points: np.ndarray, roi: np.ndarray) -> np.ndarray:
+    """Which points lie in ``roi`` (bounds inclusive).
+
+    Args:
+        points: (N, 3).
+        roi: (2, 3) box ``[min_xyz, max_xyz]`` (see :func:`validate_roi`).
+
+    Returns:
+        (N,) bool.
+    """
+    return np.all((points >= roi[0]) & (points <= roi[1]), axis=1)
+
+
 def clean_points(
     points: np.ndarray,
     roi: np.ndarray | None = None,
@@ -105,7 +118,7 @@ def clean_points(
     finite = points[np.all(np.isfinite(points), axis=1)]
     keep = np.ones(len(finite), dtype=bool)
     if roi is not None:
-        keep &= np.all((finite >= roi[0]) & (finite <= roi[1]), axis=1)
+        keep &= roi_mask(finite, roi)
     if max_depth is not None:
         keep &= finite[:, 2] <= max_depth
     return finite[keep], len(finite)

@@ -24,6 +24,7 @@ import numpy as np
 from slprnet.geometry.rotations import matrix_to_quaternion
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
 from slprnet.geometry.transforms import make_transform
+from slprnet.pipeline.preprocess import validate_roi
 
 # Keys of the ONNX model's metadata_props (docs/ARCHITECTURE.md, "ONNX metadata").
 METADATA_KEYS = ("name", "version", "class_names", "symmetries", "n_points", "k", "units", "config_hash")
@@ -44,6 +45,9 @@ class ModelInfo:
         k: K, the number of sampled points with predictions.
         units: length unit of inputs and outputs; only ``"m"`` is supported.
         config_hash: hash of the training configuration (provenance, may be empty).
+        input_roi: ``(xmin, ymin, zmin, xmax, ymax, zmax)`` camera-frame box the training clouds were
+            cropped to (the bin's cavity), or None; the pipeline crops a cloud that comes without a ROI
+            to it, since the network never saw the bin's floor and walls.
     """
 
     name: str
@@ -54,9 +58,16 @@ class ModelInfo:
     k: int
     units: str = "m"
     config_hash: str = ""
+    input_roi: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "class_names", tuple(str(c) for c in self.class_names))
+        if self.input_roi is not None:
+            try:
+                box = validate_roi(self.input_roi)
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"input_roi: {exc}") from None
+            object.__setattr__(self, "input_roi", tuple(float(v) for v in box.reshape(-1)))
         object.__setattr__(self, "symmetries", tuple(str(s) for s in self.symmetries))
         if not self.class_names:
             raise ValueError("class_names must list at least one object class")
@@ -102,6 +113,7 @@ class ModelInfo:
         out = dataclasses.asdict(self)
         out["class_names"] = list(self.class_names)
         out["symmetries"] = list(self.symmetries)
+        out["input_roi"] = None if self.input_roi is None else list(self.input_roi)
         return out
 
     def to_metadata(self) -> dict[str, str]:
@@ -115,6 +127,8 @@ class ModelInfo:
             "k": str(int(self.k)),
             "units": self.units,
             "config_hash": self.config_hash,
+            # Only models trained on crops carry the key, so older readers see the metadata they know.
+            **({"input_roi": json.dumps(list(self.input_roi))} if self.input_roi is not None else {}),
         }
 
     @classmethod
@@ -140,6 +154,20 @@ class ModelInfo:
             except ValueError:
                 raise ValueError(f"model metadata {key!r} must be an integer, got {meta[key]!r}") from None
 
+        def input_roi() -> tuple[float, ...] | None:
+            if "input_roi" not in meta:
+                return None
+            try:
+                value = json.loads(meta["input_roi"])
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"model metadata 'input_roi' is not JSON: {exc}") from None
+            if not isinstance(value, list) or len(value) != 6:
+                raise ValueError(
+                    f"model metadata 'input_roi' must be a JSON list of six numbers, "
+                    f"got {meta['input_roi']!r}"
+                )
+            return tuple(value)
+
         return cls(
             name=meta["name"],
             version=meta["version"],
@@ -149,6 +177,7 @@ class ModelInfo:
             k=integer("k"),
             units=meta.get("units", "m"),
             config_hash=meta.get("config_hash", ""),
+            input_roi=input_roi(),
         )
 
 

@@ -82,6 +82,53 @@ class BinSpec:
         zs = (-w, self.inner_z)
         return np.array([[x, y, z] for x in xs for y in ys for z in zs])
 
+    def interior_roi(
+        self,
+        T_world_camera: npt.ArrayLike,
+        wall_margin: float = 0.002,
+        floor_margin: float = 0.004,
+    ) -> npt.NDArray[np.float64]:
+        """The inner cavity as an axis-aligned box in the camera frame (a ROI of the pipeline).
+
+        The cavity shrunk by ``wall_margin`` from the walls and raised by ``floor_margin`` above the floor
+        (so that the depth noise of the floor and walls stays outside), and extended upwards to twice the
+        wall height (parts may pile above the rim). Cropping a cloud to it removes the bin itself: in the
+        hard preset 50-70 % of the points, which would otherwise take the same share of the network's
+        samples.
+
+        Args:
+            T_world_camera: ``(4, 4)`` camera pose; its rotation must map camera axes onto world axes
+                (a camera looking straight down or sideways), else the cavity is no axis-aligned box there.
+            wall_margin, floor_margin: metres, >= 0.
+
+        Returns:
+            ``(2, 3)`` ``[min_xyz, max_xyz]`` in the camera frame.
+
+        Raises:
+            ValueError: a pose that is not ``(4, 4)`` or not axis-aligned, or negative margins.
+        """
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_world_camera must have shape (4, 4), got {T.shape}")
+        if wall_margin < 0 or floor_margin < 0:
+            raise ValueError(f"margins must be >= 0, got wall {wall_margin}, floor {floor_margin}")
+        R = T[:3, :3]
+        if not np.allclose(np.abs(R), np.round(np.abs(R)), atol=1e-6) or not np.allclose(
+            np.abs(R).sum(0), 1.0, atol=1e-6
+        ):
+            raise ValueError(f"the camera's rotation is not axis-aligned with the bin: {R.round(4).tolist()}")
+        hx, hy = self.inner_x / 2 - wall_margin, self.inner_y / 2 - wall_margin
+        if hx <= 0 or hy <= 0:
+            raise ValueError(
+                f"wall_margin {wall_margin} leaves no cavity in a {self.inner_x} x {self.inner_y} bin"
+            )
+        corners = np.array(
+            [[x, y, z] for x in (-hx, hx) for y in (-hy, hy) for z in (floor_margin, 2 * self.inner_z)]
+        )
+        # camera <- world is the inverse pose; an axis-aligned box stays one under it.
+        cam = (corners - T[:3, 3]) @ R
+        return np.stack([cam.min(0), cam.max(0)])
+
     def inside(self, points: npt.ArrayLike, margin: float = 0.0) -> npt.NDArray[np.bool_]:
         """Which world points lie in the inner cavity, grown by ``margin`` (may be negative).
 
@@ -100,3 +147,23 @@ class BinSpec:
             & (p[:, 2] >= -margin)
             & (p[:, 2] <= self.inner_z + margin)
         )
+
+
+def dataset_bin_roi(manifest: dict[str, Any]) -> npt.NDArray[np.float64]:
+    """:meth:`BinSpec.interior_roi` of a scene dataset, from its manifest's bin and camera pose.
+
+    Args:
+        manifest: a dataset manifest (``generator.bin`` and ``camera.T_world_camera``).
+
+    Returns:
+        ``(2, 3)`` ``[min_xyz, max_xyz]`` in the camera frame.
+
+    Raises:
+        ValueError: the manifest lacks the bin or the camera pose, or the camera is not axis-aligned.
+    """
+    try:
+        spec = BinSpec.from_dict(manifest["generator"]["bin"])
+        pose = manifest["camera"]["T_world_camera"]
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"the dataset manifest names no bin or camera pose ({exc!r})") from None
+    return spec.interior_roi(pose)

@@ -20,6 +20,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from slprnet.network.losses import LossConfig
 from slprnet.network.model import SLPRNetConfig
 
@@ -76,16 +78,40 @@ class DataConfig:
         rotate_optical_axis: rotate each sample (points and poses) by a random angle about the camera's
             optical axis, a symmetry of the pinhole projection.
         cache_scenes: keep the decoded scenes in memory (for small datasets).
+        roi: crop every scene to a box in the camera frame before subsampling: ``None`` (no crop),
+            ``"bin"`` (the bin's inner cavity, from the dataset manifest: ``slprnet train`` replaces it
+            by the box, so a run records the box it trained on), or ``[xmin, ymin, zmin, xmax, ymax,
+            zmax]``. The box is what the pipeline should crop to at inference.
     """
 
     val_fraction: float = 0.1
     jitter_std: float = 0.0
     rotate_optical_axis: bool = False
     cache_scenes: bool = False
+    roi: str | tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if not 0 <= self.val_fraction < 1 or self.jitter_std < 0:
             raise ValueError("data: val_fraction must be in [0, 1) and jitter_std >= 0")
+        if isinstance(self.roi, str):
+            if self.roi != "bin":
+                raise ValueError(f"data.roi must be null, 'bin' or six numbers, got {self.roi!r}")
+        elif self.roi is not None:
+            from slprnet.pipeline.preprocess import validate_roi
+
+            try:
+                box = validate_roi(self.roi)
+            except (ValueError, TypeError) as exc:
+                raise ValueError(f"data.roi: {exc}") from None
+            object.__setattr__(self, "roi", tuple(float(v) for v in box.reshape(-1)))
+
+    def roi_box(self) -> np.ndarray | None:
+        """The crop as a ``(2, 3)`` box, or None; ``"bin"`` must have been resolved (ValueError)."""
+        if self.roi is None:
+            return None
+        if isinstance(self.roi, str):
+            raise ValueError("data.roi 'bin' must be resolved against a dataset's bin first")
+        return np.asarray(self.roi, dtype=np.float64).reshape(2, 3)
 
 
 @dataclass(frozen=True)
@@ -99,6 +125,8 @@ class LoopConfig:
         val_every_epochs: validate every this many epochs (and at the end).
         log_every: write a train record to metrics.jsonl every this many steps.
         checkpoint_every_steps: also save ``last.pt`` every this many steps (0 = only at epoch ends).
+        freeze_sampler: train the pose network behind a fixed learned sampler
+            (:meth:`slprnet.network.model.SLPRNet.freeze_sampler`; start from one with ``--init``).
     """
 
     batch_size: int = 8
@@ -107,6 +135,7 @@ class LoopConfig:
     val_every_epochs: int = 1
     log_every: int = 10
     checkpoint_every_steps: int = 0
+    freeze_sampler: bool = False
 
     def __post_init__(self) -> None:
         if self.batch_size < 2:
@@ -142,8 +171,9 @@ class TrainConfig:
             "model": self.model.to_dict(),
             "loss": self.loss.to_dict(),
             "optim": optim,
-            "data": asdict(self.data),
-            "train": asdict(self.train),
+            # Without a crop the key is left out, so configs from before it existed keep their hash.
+            "data": {k: v for k, v in asdict(self.data).items() if k != "roi" or v is not None},
+            "train": {k: v for k, v in asdict(self.train).items() if k != "freeze_sampler" or v},
         }
 
     @classmethod
@@ -155,6 +185,9 @@ class TrainConfig:
             _check_keys(OptimConfig, optim, "optim")
             if "betas" in optim:
                 optim["betas"] = tuple(float(b) for b in optim["betas"])
+            data = dict(d.get("data", {}))
+            if isinstance(data.get("roi"), list):
+                data["roi"] = tuple(data["roi"])
             for section in ("data", "train"):
                 _check_keys({"data": DataConfig, "train": LoopConfig}[section], d.get(section, {}), section)
             return cls(
@@ -163,7 +196,7 @@ class TrainConfig:
                 model=SLPRNetConfig.from_dict(d.get("model", {})),
                 loss=LossConfig.from_dict(d.get("loss", {})),
                 optim=OptimConfig(**optim),
-                data=DataConfig(**d.get("data", {})),
+                data=DataConfig(**data),
                 train=LoopConfig(**d.get("train", {})),
             )
         except TypeError as exc:  # a wrongly typed value reaching a dataclass

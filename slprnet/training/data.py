@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from slprnet.network.symmetry import SymmetryTable
+from slprnet.pipeline.preprocess import roi_mask
 
 SCENE_ARRAYS = ("points", "class_id", "instance_id", "visibility", "inst_R", "inst_t")
 
@@ -171,6 +172,7 @@ def make_sample(
     rng: np.random.Generator,
     jitter_std: float = 0.0,
     rotate_optical_axis: bool = False,
+    roi: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """One training sample from one scene's arrays.
 
@@ -179,6 +181,7 @@ def make_sample(
             inst_t (I,3)``.
         num_points: ``N``.
         rng: randomness of the subsampling and augmentation.
+        roi: optional ``(2, 3)`` box ``[min_xyz, max_xyz]``; points outside are dropped first.
 
     Returns:
         ``points [N,3] float32, class_id [N] int64, visibility [N] float32, R [N,3,3] float32,
@@ -187,8 +190,14 @@ def make_sample(
     pts = np.asarray(scene["points"], dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise ValueError(f"scene points must be (M,3) with M > 0, got {pts.shape}")
-    m = len(pts)
-    idx = rng.choice(m, size=num_points, replace=m < num_points)
+    if roi is None:
+        kept = np.arange(len(pts))
+    else:
+        kept = np.flatnonzero(roi_mask(pts, roi))
+        if len(kept) == 0:
+            raise ValueError(f"no point of the scene lies in the roi {np.asarray(roi).tolist()}")
+    m = len(kept)
+    idx = kept[rng.choice(m, size=num_points, replace=m < num_points)]
     inst = np.asarray(scene["instance_id"])[idx].astype(np.int64)
     inst_R = np.asarray(scene["inst_R"], dtype=np.float64).reshape(-1, 3, 3)
     inst_t = np.asarray(scene["inst_t"], dtype=np.float64).reshape(-1, 3)
@@ -239,6 +248,7 @@ class SampleBatcher:
         seed: int,
         jitter_std: float = 0.0,
         rotate_optical_axis: bool = False,
+        roi: np.ndarray | None = None,
     ) -> None:
         if len(source) == 0:
             raise ValueError("no scenes to train on")
@@ -248,6 +258,7 @@ class SampleBatcher:
         self.seed = seed
         self.jitter_std = jitter_std
         self.rotate = rotate_optical_axis
+        self.roi = roi
 
     def batches_per_epoch(self) -> int:
         return -(-len(self.source) // self.batch_size)
@@ -276,6 +287,8 @@ class SampleBatcher:
         for slot, s in enumerate(scenes):
             rng = np.random.default_rng([self.seed, epoch, index, slot, int(s)])
             samples.append(
-                make_sample(self.source.arrays(int(s)), self.num_points, rng, self.jitter_std, self.rotate)
+                make_sample(
+                    self.source.arrays(int(s)), self.num_points, rng, self.jitter_std, self.rotate, self.roi
+                )
             )
         return {k: torch.from_numpy(np.stack([smp[k] for smp in samples])) for k in samples[0]}

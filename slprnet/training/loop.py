@@ -239,6 +239,10 @@ def train(
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise TrainError("device 'cuda' requested but torch sees no CUDA device")
     dev = torch.device(device)
+    try:
+        roi = config.data.roi_box()
+    except ValueError as exc:
+        raise TrainError(str(exc)) from None
     resumed: Checkpoint | None = None
     if resume:
         resumed = load_checkpoint(last_path)
@@ -350,9 +354,10 @@ def train(
         loop.seed,
         config.data.jitter_std,
         config.data.rotate_optical_axis,
+        roi,
     )
     val_batcher = (
-        SampleBatcher(val_source, config.model.num_points, loop.batch_size, loop.seed + 1)
+        SampleBatcher(val_source, config.model.num_points, loop.batch_size, loop.seed + 1, roi=roi)
         if val_source is not None and len(val_source) > 0
         else None
     )
@@ -387,6 +392,14 @@ def train(
         model.sampler.init_from_points(
             batcher.batch(0, 0)["points"].to(dev), torch.Generator().manual_seed(loop.seed)
         )
+
+    if loop.freeze_sampler:
+        try:
+            model.freeze_sampler()
+        except ValueError as exc:
+            raise TrainError(f"train.freeze_sampler: {exc}") from None
+        if resumed is None and initial is None:
+            say("train.freeze_sampler without --init: the sampler stays at its random initialisation")
 
     start_step = step
     stop_at = total if stop_after is None else min(total, step + max(int(stop_after), 0))

@@ -7,6 +7,8 @@ paper's visibility. Everything after the network — resampling, clustering, agg
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import CX, CY, FX, FY, render
@@ -279,3 +281,38 @@ def test_model_info_metadata_round_trip() -> None:
         ModelInfo("m", "1", ("a",), ("cyclic:q:3",), 10, 10)
     with pytest.raises(ValueError, match=r"units must be 'm'"):
         ModelInfo("m", "1", ("a",), ("none",), 10, 10, units="mm")
+
+
+def test_model_info_carries_the_training_crop() -> None:
+    info = ModelInfo("m", "1", ("a",), ("none",), 10, 10, input_roi=[[-0.1, -0.1, 0.2], [0.1, 0.1, 0.8]])
+    assert info.input_roi == (-0.1, -0.1, 0.2, 0.1, 0.1, 0.8)
+    meta = info.to_metadata()
+    assert meta["input_roi"] == "[-0.1, -0.1, 0.2, 0.1, 0.1, 0.8]"
+    assert ModelInfo.from_metadata(meta) == info
+    # A model without a crop writes no key, so its metadata is what it was before crops existed.
+    assert "input_roi" not in ModelInfo("m", "1", ("a",), ("none",), 10, 10).to_metadata()
+    with pytest.raises(ValueError, match=r"'input_roi' must be a JSON list of six numbers"):
+        ModelInfo.from_metadata(meta | {"input_roi": "[1, 2]"})
+    with pytest.raises(ValueError, match=r"input_roi: roi minimum exceeds maximum on axis z"):
+        ModelInfo("m", "1", ("a",), ("none",), 10, 10, input_roi=[0, 0, 1, 1, 1, 0])
+
+
+def test_a_model_trained_on_crops_crops_clouds_sent_without_an_roi(scene) -> None:
+    frame, truth, info, objects = scene
+    # The "training crop" of this model holds only the right-hand bunny (x > 0.05 m).
+    cropped_info = dataclasses.replace(info, input_roi=(0.05, -1.0, 0.0, 1.0, 1.0, 2.0))
+
+    def estimator(**kwargs):
+        runner = OracleRunner(frame.points, frame.point_labels, truth, info.num_classes)
+        return PoseEstimator(runner, cropped_info, objects, **kwargs)
+
+    pts = frame.points
+    by_model = estimator().estimate(pts, EstimateOptions(icp=False))
+    assert len(by_model.instances) == 1 and np.linalg.norm(by_model.instances[0].t - truth[2][2]) < 3e-3
+    assert by_model.n_points_used < len(pts)
+    # The request's own roi wins over the model's; default_roi=None turns the crop off.
+    everything = EstimateOptions(roi=[-1, -1, 0, 1, 1, 2], icp=False)
+    assert len(estimator().estimate(pts, everything).instances) == 3
+    assert len(estimator(default_roi=None).estimate(pts, EstimateOptions(icp=False)).instances) == 3
+    with pytest.raises(ValueError, match=r"default_roi must be 'model', None or a box"):
+        estimator(default_roi="bin")

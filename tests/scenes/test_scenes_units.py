@@ -167,3 +167,27 @@ def test_scene_object_rejects_flat_meshes_and_names_unknown_objects() -> None:
     assert obj.symmetry.kind == "finite" and obj.Lambda is not None
     assert len(obj.hull_vertices) <= 96
     assert obj.spawn_radius_m >= obj.diameter_m / 2 - 1e-9
+
+
+def test_interior_roi_crops_the_bin_away_and_keeps_its_cavity() -> None:
+    bin_spec = BinSpec(0.6, 0.6, 0.3)
+    T_wc = look_down_pose(1.1)
+    roi = bin_spec.interior_roi(T_wc, wall_margin=0.002, floor_margin=0.004)
+    np.testing.assert_allclose(roi, [[-0.298, -0.298, 0.5], [0.298, 0.298, 1.096]], atol=1e-12)
+    frame = DepthRenderer(KINECT_V2_DEPTH, T_wc, bin_spec).render([], np.zeros((0, 4, 4)))
+    cloud, _ = backproject(frame.depth, KINECT_V2_DEPTH)
+    assert len(cloud) > 30000  # floor and walls
+    kept = np.all((cloud >= roi[0]) & (cloud <= roi[1]), axis=1)
+    assert kept.sum() == 0
+    # A point 5 cm above the floor near a corner of the cavity stays.
+    world = np.array([0.29, -0.29, 0.05, 1.0])
+    cam = (np.linalg.inv(T_wc) @ world)[:3]
+    assert np.all((cam >= roi[0]) & (cam <= roi[1]))
+    tilted = T_wc.copy()
+    tilted[:3, :3] = tilted[:3, :3] @ np.array(
+        [[1, 0, 0], [0, np.cos(0.2), -np.sin(0.2)], [0, np.sin(0.2), np.cos(0.2)]]
+    )
+    with pytest.raises(ValueError, match="not axis-aligned"):
+        bin_spec.interior_roi(tilted)
+    with pytest.raises(ValueError, match=r"leaves no cavity"):
+        bin_spec.interior_roi(T_wc, wall_margin=0.4)

@@ -184,3 +184,17 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     monkeypatch.setenv("SLPRNET_POSE_PASSES", "0")
     with pytest.raises(ValueError, match="pose_passes"):
         Settings()
+
+
+def test_default_roi_setting(monkeypatch) -> None:
+    assert Settings().default_roi_box() == "model"
+    monkeypatch.setenv("SLPRNET_DEFAULT_ROI", "None")
+    assert Settings().default_roi_box() is None
+    monkeypatch.setenv("SLPRNET_DEFAULT_ROI", "-0.1,-0.1,0.2,0.1,0.1,0.8")
+    assert Settings().default_roi_box() == [-0.1, -0.1, 0.2, 0.1, 0.1, 0.8]
+    monkeypatch.setenv("SLPRNET_DEFAULT_ROI", "0,0,1,1,1,0")
+    with pytest.raises(ValueError, match=r"default_roi[\s\S]*minimum exceeds maximum on axis z"):
+        Settings()
+    monkeypatch.setenv("SLPRNET_DEFAULT_ROI", "bin")
+    with pytest.raises(ValueError, match=r"default_roi[\s\S]*six comma-separated numbers"):
+        Settings()

@@ -24,6 +24,7 @@ from service_testlib import (
     npy_bytes,
     png16_bytes,
     render_scene,
+    running_server,
 )
 
 from service.grpc_api.generated import pose_estimation_pb2 as pb
@@ -143,6 +144,27 @@ def test_model_info_matches_http(stub, server) -> None:
     assert [(c.index, c.name, c.symmetry, c.diameter_m) for c in info.classes] == [
         (c["index"], c["name"], c["symmetry"], c["diameter_m"]) for c in http["classes"]
     ]
+    # The transport model was not trained on crops and the server names no default: no crop.
+    assert http["default_roi"] is None and not info.HasField("default_roi")
+
+
+def test_default_roi_setting_is_reported_and_applied(tmp_path, transport_model) -> None:
+    from slprnet_client import PoseClient
+
+    box = [-0.05, -0.2, 0.1, 0.2, 0.2, 1.5]  # keeps the parts right of x = -0.05 m
+    with running_server(transport_model, tmp_path / "roi.log", default_roi=",".join(map(str, box))) as server:
+        http = httpx.get(f"{server.url}/v1/models", timeout=10).json()
+        assert http["default_roi"] == box
+        channel, stub = grpc_stub(server.grpc_target)
+        with channel:
+            roi = stub.GetModelInfo(pb.GetModelInfoRequest(), timeout=10).default_roi
+            assert [roi.min.x, roi.min.y, roi.min.z, roi.max.x, roi.max.y, roi.max.z] == pytest.approx(box)
+        with PoseClient(server.url) as client:
+            assert client.model_info().default_roi == pytest.approx(tuple(box))
+            cropped = client.estimate(SCENE.points, icp=False)
+            everything = client.estimate(SCENE.points, icp=False, roi=[-1, -1, 0, 1, 1, 2])
+        assert cropped.n_points_used < everything.n_points_used == len(SCENE.points)
+        assert all(d.position[0] > -0.05 for d in cropped.detections)
 
 
 def test_health_and_reflection(server) -> None:

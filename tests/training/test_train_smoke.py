@@ -138,3 +138,46 @@ def test_smoke_recipe_trains_on_generated_scenes(tmp_path: Path, restore_threads
         pytest.xfail(
             f"smoke recipe recovered {found} of {to_find} visible instances (floor {RECOVERY_FLOOR})"
         )
+
+
+def test_train_resolves_the_bin_crop_from_the_dataset(tmp_path: Path, restore_threads: None) -> None:
+    from slprnet.network.checkpoint import load_checkpoint
+    from slprnet.scenes.container import dataset_bin_roi
+
+    data = tmp_path / "data"
+    generate = ["data", "generate", "--out", str(data), "--scenes", "2", "--objects", "bunny,gear"]
+    assert (
+        main([*generate, "--preset", "hard", "--min-objects", "5", "--max-objects", "8", "--no-progress"])
+        == 0
+    )
+    config = tmp_path / "crop.json"
+    config.write_text(
+        json.dumps(
+            {
+                "model": {
+                    "num_points": 256,
+                    "num_samples": 64,
+                    "sampler": "random",
+                    "pointnet2": {
+                        "sa": [{"npoint": 16, "radius": 0.08, "nsample": 8, "mlp": [16]}],
+                        "fp": [[16]],
+                    },
+                    "head_hidden": [16],
+                },
+                "data": {"roi": "bin", "val_fraction": 0.0},
+                "train": {"batch_size": 2, "steps": 2},
+            }
+        )
+    )
+    run = tmp_path / "run"
+    args = ["train", "--data", str(data), "--out", str(run), "--config", str(config), "--threads", "1"]
+    assert main([*args, "--no-progress"]) == 0
+    box = dataset_bin_roi(load_dataset(data).manifest)
+    recorded = json.loads((run / "config.json").read_text())["config"]["data"]["roi"]
+    np.testing.assert_allclose(recorded, box.reshape(-1))
+    # The checkpoint names the crop, so the pipeline (and the export's metadata) can apply it.
+    ckpt = load_checkpoint(run / "checkpoints" / "last.pt")
+    np.testing.assert_allclose(ckpt.input_roi, box.reshape(-1))
+    # Resuming with the file's "bin" resolves to the same box, hence the same config hash.
+    assert main([*args, "--no-progress", "--resume", "--max-steps", "3"]) == 0
+    assert load_checkpoint(run / "checkpoints" / "last.pt").step == 3

@@ -155,3 +155,35 @@ def test_class_info_from_manifest() -> None:
         ClassInfo.from_manifest({"objects": [{**manifest["objects"][0], "class_index": 3}]})
     with pytest.raises(ValueError, match="malformed"):
         ClassInfo.from_manifest({"objects": [{"name": "x", "class_index": 1}]})
+
+
+def test_roi_crops_before_subsampling() -> None:
+    scene = _scene(3, m=2000)
+    box = np.array([[-0.1, -0.1, 0.8], [0.2, 0.3, 1.1]])
+    inside = np.all((scene["points"] >= box[0]) & (scene["points"] <= box[1]), axis=1)
+    s = make_sample(scene, 150, np.random.default_rng(0), roi=box)
+    assert np.all((s["points"] >= box[0] - 1e-6) & (s["points"] <= box[1] + 1e-6))
+    # Labels still follow their points, and only the cropped cloud was drawn from (without replacement).
+    rows = {tuple(p): i for i, p in enumerate(scene["points"].tolist())}
+    picked = [rows[tuple(p)] for p in s["points"].tolist()]
+    assert all(inside[i] for i in picked) and len(set(picked)) == 150
+    np.testing.assert_array_equal(s["class_id"], scene["class_id"][picked])
+    with pytest.raises(ValueError, match=r"no point of the scene lies in the roi"):
+        make_sample(scene, 10, np.random.default_rng(0), roi=np.array([[5, 5, 5], [6, 6, 6]]))
+
+
+def test_data_roi_config() -> None:
+    # No crop: the key stays out of the dict, so the hashes of configs from before crops hold.
+    assert "roi" not in TrainConfig().to_dict()["data"]
+    assert TrainConfig.from_dict({"data": {"roi": None}}).hash() == TrainConfig().hash()
+    binned = TrainConfig.from_dict({"data": {"roi": "bin"}})
+    with pytest.raises(ValueError, match=r"'bin' must be resolved"):
+        binned.data.roi_box()
+    boxed = TrainConfig.from_dict({"data": {"roi": [-0.1, -0.1, 0.2, 0.1, 0.1, 0.8]}})
+    assert boxed.data.roi_box().tolist() == [[-0.1, -0.1, 0.2], [0.1, 0.1, 0.8]]
+    assert TrainConfig.from_dict(json.loads(json.dumps(boxed.to_dict()))) == boxed
+    assert len({TrainConfig().hash(), binned.hash(), boxed.hash()}) == 3
+    with pytest.raises(ValueError, match=r"data.roi must be null, 'bin' or six numbers"):
+        TrainConfig.from_dict({"data": {"roi": "floor"}})
+    with pytest.raises(ValueError, match=r"data.roi: roi must have shape"):
+        TrainConfig.from_dict({"data": {"roi": [1, 2, 3]}})

@@ -296,3 +296,32 @@ def test_cli_reports_user_errors(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert "neither a file nor a shipped config" in capsys.readouterr().err
     assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--max-steps", "0"]) == 2
     assert "--max-steps" in capsys.readouterr().err
+
+
+def test_freeze_sampler_trains_the_pose_network_behind_a_fixed_sampler(tmp_path: Path, scenes: list) -> None:
+    src = ListSource(scenes[:2])
+    learned_cfg = _config(2)
+    train(learned_cfg, src, CLASSES, tmp_path / "learned", progress=False)
+    learned = load_checkpoint(tmp_path / "learned" / "checkpoints" / "last.pt")
+    frozen_cfg = TrainConfig.from_dict(
+        {**learned_cfg.to_dict(), "train": {**learned_cfg.to_dict()["train"], "freeze_sampler": True}}
+    )
+    assert frozen_cfg.hash() != learned_cfg.hash()
+    assert "freeze_sampler" not in learned_cfg.to_dict()["train"]  # older configs keep their hash
+    train(frozen_cfg, src, CLASSES, tmp_path / "frozen", progress=False, init_from=learned.path)
+    frozen = load_checkpoint(tmp_path / "frozen" / "checkpoints" / "last.pt")
+    moved = []
+    for name, value in frozen.model_state.items():
+        if not value.dtype.is_floating_point:
+            continue
+        if name.startswith("sampler."):
+            # Weights and batch-norm statistics alike: the sampler ran in eval mode without gradients.
+            torch.testing.assert_close(value, learned.model_state[name], rtol=0, atol=0, msg=name)
+        elif not torch.equal(value, learned.model_state[name]):
+            moved.append(name)
+    assert any(n.startswith("heads.") for n in moved) and any(n.startswith("backbone.") for n in moved)
+    random_cfg = TrainConfig.from_dict(
+        {**frozen_cfg.to_dict(), "model": {**frozen_cfg.model.to_dict(), "sampler": "random"}}
+    )
+    with pytest.raises(TrainError, match=r"freeze_sampler: freeze_sampler needs the learned sampler"):
+        train(random_cfg, src, CLASSES, tmp_path / "r", progress=False)

@@ -233,7 +233,7 @@ class ClassInfo(_message.Message):
     def __init__(self, index: _Optional[int] = ..., name: _Optional[str] = ..., symmetry: _Optional[str] = ..., diameter_m: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "units", "n_points", "k", "config_hash", "classes")
+    __slots__ = ("name", "version", "units", "n_points", "k", "config_hash", "classes", "default_roi")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     UNITS_FIELD_NUMBER: _ClassVar[int]
@@ -241,6 +241,7 @@ class ModelInfo(_message.Message):
     K_FIELD_NUMBER: _ClassVar[int]
     CONFIG_HASH_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_ROI_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     units: str
@@ -248,4 +249,5 @@ class ModelInfo(_message.Message):
     k: int
     config_hash: str
     classes: _containers.RepeatedCompositeFieldContainer[ClassInfo]
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ...) -> None: ...
+    default_roi: Box
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., default_roi: _Optional[_Union[Box, _Mapping]] = ...) -> None: ...
