@@ -193,7 +193,11 @@ class InferenceEngine:
             self.estimator.surfaces.get(obj)  # sample each class's surface once, not in a request
         cloud = warmup_cloud([c.diameter_m for c in self.estimator.classes], self.model_info.n_points)
         try:
-            self.estimator.estimate(cloud, EstimateOptions(icp=True))
+            # The synthetic view need not lie in the model's crop (the training bin's cavity, which may
+            # exclude a floor 1 m away): its own box keeps every point, so the warm-up runs the network and
+            # ICP on the whole view whatever the default crop is.
+            box = np.stack([cloud.min(0), cloud.max(0)]).astype(np.float64)
+            self.estimator.estimate(cloud, EstimateOptions(roi=box, icp=True))
         except Exception as exc:
             raise ModelUnavailable(f"model {self.model_path} failed its warm-up run: {exc}") from exc
         ms = (time.perf_counter() - start) * 1000.0

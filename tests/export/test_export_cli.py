@@ -195,6 +195,7 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
         "alternative_class_prob": 0.05,
         "passes": 1,
         "sampler": "learned",
+        "roi": None,  # the exported test model was not trained on crops
     }
     # The ONNX graph has its sampler fused in: asking for another one is a clear error, not a crash.
     assert main([*base, "--out", str(tmp_path / "bad"), "--sampler", "fps"]) != 0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from service_testlib import CX, CY, DEPTH_SCALE, FX, FY, render_scene
 
-from service.core.engine import InferenceEngine, Intrinsics, ModelUnavailable
+from service.core.engine import InferenceEngine, Intrinsics, ModelUnavailable, warmup_cloud
 from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
 from service.grpc_api.mailbox import LatestMailbox
 from service.settings import Settings, available_cpus, shipped_model_path
@@ -198,3 +198,16 @@ def test_default_roi_setting(monkeypatch) -> None:
     monkeypatch.setenv("SLPRNET_DEFAULT_ROI", "bin")
     with pytest.raises(ValueError, match=r"default_roi[\s\S]*six comma-separated numbers"):
         Settings()
+
+
+def test_warm_up_runs_whatever_the_default_crop(transport_model) -> None:
+    # A default crop that holds none of the synthetic warm-up view (a floor 1 m away) must not fail the
+    # warm-up: it runs on its own box. Requests then get the crop.
+    engine = make_engine(transport_model, default_roi="-0.1,-0.1,0.2,0.1,0.1,0.5")
+    try:
+        assert engine.warm_up() > 0 and engine.ready
+        cloud = warmup_cloud([0.1], 2048)
+        with pytest.raises(ValueError, match=r"0 of \d+ finite points left after the roi crop"):
+            engine.estimator.estimate(cloud)
+    finally:
+        engine.close()
