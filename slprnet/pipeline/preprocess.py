@@ -87,6 +87,23 @@ def validate_roi(roi: np.ndarray | tuple | list) -> np.ndarray:
     return box
 
 
+def roi_tuple(roi: object, what: str) -> tuple[float, ...]:
+    """A ROI as the six floats ``(xmin, ymin, zmin, xmax, ymax, zmax)`` that configs and metadata store.
+
+    Args:
+        roi: anything :func:`validate_roi` takes.
+        what: the field's name, for the message.
+
+    Raises:
+        ValueError: ``"<what>: <why>"``.
+    """
+    try:
+        box = validate_roi(roi)  # type: ignore[arg-type]
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{what}: {exc}") from None
+    return tuple(float(v) for v in box.reshape(-1))
+
+
 def roi_mask(points: np.ndarray, roi: np.ndarray) -> np.ndarray:
     """Which points lie in ``roi`` (bounds inclusive).
 

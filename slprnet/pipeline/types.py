@@ -24,7 +24,7 @@ import numpy as np
 from slprnet.geometry.rotations import matrix_to_quaternion
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
 from slprnet.geometry.transforms import make_transform
-from slprnet.pipeline.preprocess import validate_roi
+from slprnet.pipeline.preprocess import roi_tuple
 
 # Keys of the ONNX model's metadata_props (docs/ARCHITECTURE.md, "ONNX metadata").
 METADATA_KEYS = ("name", "version", "class_names", "symmetries", "n_points", "k", "units", "config_hash")
@@ -63,11 +63,7 @@ class ModelInfo:
     def __post_init__(self) -> None:
         object.__setattr__(self, "class_names", tuple(str(c) for c in self.class_names))
         if self.input_roi is not None:
-            try:
-                box = validate_roi(self.input_roi)
-            except (ValueError, TypeError) as exc:
-                raise ValueError(f"input_roi: {exc}") from None
-            object.__setattr__(self, "input_roi", tuple(float(v) for v in box.reshape(-1)))
+            object.__setattr__(self, "input_roi", roi_tuple(self.input_roi, "input_roi"))
         object.__setattr__(self, "symmetries", tuple(str(s) for s in self.symmetries))
         if not self.class_names:
             raise ValueError("class_names must list at least one object class")

@@ -97,13 +97,9 @@ class DataConfig:
             if self.roi != "bin":
                 raise ValueError(f"data.roi must be null, 'bin' or six numbers, got {self.roi!r}")
         elif self.roi is not None:
-            from slprnet.pipeline.preprocess import validate_roi
+            from slprnet.pipeline.preprocess import roi_tuple
 
-            try:
-                box = validate_roi(self.roi)
-            except (ValueError, TypeError) as exc:
-                raise ValueError(f"data.roi: {exc}") from None
-            object.__setattr__(self, "roi", tuple(float(v) for v in box.reshape(-1)))
+            object.__setattr__(self, "roi", roi_tuple(self.roi, "data.roi"))
 
     def roi_box(self) -> np.ndarray | None:
         """The crop as a ``(2, 3)`` box, or None; ``"bin"`` must have been resolved (ValueError)."""
