@@ -41,6 +41,7 @@ def main() -> None:
     parser.add_argument("--roi", choices=("model", "bin", "none"), default="model")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    torch.manual_seed(0)  # the random sampler draws from torch: without a seed each run sees other points
     ckpt = load_checkpoint(args.checkpoint)
     dataset = load_dataset(args.data)
     classes = ClassInfo.from_manifest(dataset.manifest)
