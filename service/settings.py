@@ -15,7 +15,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from slprnet.pipeline.parallel import available_cpus
-from slprnet.pipeline.preprocess import validate_roi
+from slprnet.pipeline.preprocess import roi_tuple
 from slprnet.pipeline.types import IcpConfig, PostprocessConfig
 
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
@@ -30,8 +30,7 @@ def parse_roi_spec(text: str) -> list[float]:
         raise ValueError(
             f"roi must be 'model', 'none' or six comma-separated numbers, got {text!r}"
         ) from None
-    validate_roi(values)
-    return values
+    return list(roi_tuple(values, "roi"))
 
 
 def shipped_model_path() -> Path:

@@ -230,9 +230,7 @@ class InferenceEngine:
             "n_points": info.n_points,
             "k": info.k,
             "config_hash": info.config_hash,
-            "default_roi": None
-            if self.estimator.default_roi is None
-            else self.estimator.default_roi.reshape(-1).tolist(),
+            "default_roi": self.estimator.default_roi_values,
             "classes": [
                 {
                     "index": c.index,

@@ -103,9 +103,7 @@ class SlprnetDetector:
             "sampler": str(getattr(self.estimator.runner, "sampler", "learned")),
             "points": self.estimator.model_info.k,
             # The crop of every frame (the model's training crop): what the network and ICP saw.
-            "roi": None
-            if self.estimator.default_roi is None
-            else self.estimator.default_roi.reshape(-1).tolist(),
+            "roi": self.estimator.default_roi_values,
         }
 
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:

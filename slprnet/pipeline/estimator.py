@@ -177,6 +177,11 @@ class PoseEstimator:
         self.surfaces = SurfaceCache(self.config.icp.model_points, seed=0)
         self.workers = WorkerPool(workers)
 
+    @property
+    def default_roi_values(self) -> list[float] | None:
+        """:attr:`default_roi` as the six numbers reports and API answers carry, or None."""
+        return None if self.default_roi is None else self.default_roi.reshape(-1).tolist()
+
     # -- public API ---------------------------------------------------------------------------------
 
     def estimate(self, points: np.ndarray, options: EstimateOptions | None = None) -> EstimateResult:
