@@ -3,12 +3,14 @@
     slprnet export --checkpoint CKPT --out model.onnx [--name NAME] [--version V] [--opset 18]
                    [--check-data DIR] [--check-scenes 4] [--skip-parity] [--eval-report report.json]
                    [--train-summary train.json] [--train-data DIR] [--triton-repo DIR] [--overwrite]
-                   [--threads N] [--json]
+                   [--weights-out FILE.pt] [--threads N] [--json]
     slprnet export --parity-only --checkpoint CKPT --onnx FILE [--data DIR] [--json]
 
 The model is written (atomically) only after onnxruntime and torch agree on the parity clouds (held-out
 scenes from ``--check-data``, else synthetic bin-like clouds); its model card ``<stem>.card.json`` goes
-beside it. Exit status: 0 done, 1 parity failed (nothing written), 2 bad input.
+beside it; ``--weights-out`` writes the same weights as a checkpoint without training state (what
+``slprnet train --init`` fine-tunes from). Exit status: 0 done, 1 parity failed (nothing written),
+2 bad input.
 """
 
 from __future__ import annotations
@@ -64,6 +66,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-data", type=Path, default=None, help="training dataset, for the card")
     parser.add_argument(
         "--triton-repo", type=Path, default=None, help="also write a Triton/KServe model repository here"
+    )
+    parser.add_argument(
+        "--weights-out",
+        type=Path,
+        default=None,
+        help="also write the exported weights as a checkpoint without optimiser state (.pt)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
     parser.add_argument("--no-optimize", action="store_true", help="skip the onnxruntime graph rewrites")
@@ -188,6 +196,11 @@ def _export(args: argparse.Namespace) -> int:
             check_repository_target(args.triton_repo, args.name, args.overwrite)
         except TritonError as exc:
             raise CliError(str(exc)) from None
+    if args.weights_out is not None:
+        if args.weights_out.suffix != ".pt":
+            raise CliError(f"--weights-out {args.weights_out}: expected a .pt file")
+        if args.weights_out.exists() and not args.overwrite:
+            raise CliError(f"--weights-out {args.weights_out} exists (pass --overwrite to replace it)")
     clouds, described = _check_clouds(args)
     context["data"]["parity_check"] = None if args.skip_parity else described
     try:
@@ -212,6 +225,12 @@ def _export(args: argparse.Namespace) -> int:
     except ExportError as exc:
         raise CliError(str(exc)) from None
     summary = result.to_dict()
+    if args.weights_out is not None:
+        from slprnet.network.checkpoint import load_checkpoint, save_checkpoint, weights_only
+
+        # Written only after the graph passed parity, so the two files always hold the same weights.
+        save_checkpoint(weights_only(load_checkpoint(args.checkpoint)), args.weights_out)
+        summary["weights_out"] = str(args.weights_out)
     if args.triton_repo is not None:
         from model_export.triton import TritonError, write_repository
 
@@ -229,6 +248,8 @@ def _export(args: argparse.Namespace) -> int:
             f"wrote {result.path} ({result.size_bytes / 1e6:.1f} MB, sha256 {result.sha256[:12]}) in "
             f"{result.seconds:.0f} s; card {result.card_path}; {parity}"
         )
+        if "weights_out" in summary:
+            print(f"weights (no training state): {summary['weights_out']}")
         if "triton_repo" in summary:
             print(f"Triton model repository: {summary['triton_repo']}")
     return 0

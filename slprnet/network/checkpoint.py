@@ -155,6 +155,15 @@ def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike[str]) -> Non
         raise
 
 
+def weights_only(checkpoint: Checkpoint) -> Checkpoint:
+    """``checkpoint`` without its optimiser, schedule and RNG state: what ``--init`` and export read.
+
+    The shipped weights travel in this form (a third of a training checkpoint's size); a run cannot
+    ``--resume`` from it, only start from it.
+    """
+    return dataclasses.replace(checkpoint, path=None, optimizer_state=None, scheduler_state=None, rng={})
+
+
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> Checkpoint:
     """Read a checkpoint written by :func:`save_checkpoint`.
 

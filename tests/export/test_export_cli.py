@@ -13,6 +13,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+import torch
 from export_helpers import Exported
 
 from model_export.metadata import model_info_from_checkpoint
@@ -205,3 +206,40 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
     assert main([*base, "--out", str(tmp_path / "bad"), "--passes", "0"]) != 0
     assert "--passes must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_weights_out_holds_the_exported_weights_without_training_state(
+    exported: Exported, tmp_path: Path
+) -> None:
+    weights = tmp_path / "shipped.pt"
+    out = tmp_path / "model.onnx"
+    args = ["export", "--checkpoint", str(exported.checkpoint), "--out", str(out), "--skip-parity"]
+    rc, text = _run([*args, "--weights-out", str(weights), "--json"])
+    assert rc == 0, text
+    assert json.loads(text)["weights_out"] == str(weights)
+    source, shipped = load_checkpoint(exported.checkpoint), load_checkpoint(weights)
+    assert shipped.optimizer_state is None and shipped.scheduler_state is None and shipped.rng == {}
+    assert shipped.model_config == source.model_config and shipped.config_hash == source.config_hash
+    assert shipped.model_state.keys() == source.model_state.keys()
+    for name, tensor in source.model_state.items():
+        assert torch.equal(shipped.model_state[name], tensor), name
+    # --overwrite replaces the file; without it the export refuses before writing anything.
+    rc, _ = _run([*args, "--weights-out", str(weights), "--overwrite"])
+    assert rc == 0
+    other = tmp_path / "again"
+    other.mkdir()
+    rc, _ = _run(
+        [
+            "export",
+            "--checkpoint",
+            str(exported.checkpoint),
+            "--out",
+            str(other / "m.onnx"),
+            "--skip-parity",
+            "--weights-out",
+            str(weights),
+        ]
+    )
+    assert rc == 2 and list(other.iterdir()) == []
+    rc, _ = _run([*args, "--overwrite", "--weights-out", str(tmp_path / "weights.bin")])
+    assert rc == 2
