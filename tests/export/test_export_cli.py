@@ -69,8 +69,15 @@ def test_onnxruntime_runs_dynamic_batch_and_matches_torch(exported: Exported, ba
     for row in out["sample_index"]:
         assert len(np.unique(row)) == k and row.min() >= 0 and row.max() < 2048
     ref = TorchRunner(exported.checkpoint)(points)
-    np.testing.assert_array_equal(out["sample_index"], ref["sample_index"])
-    np.testing.assert_allclose(out["center"], ref["center"], atol=1e-5)
+    # The matching's nearest-neighbour choices can tie in float32, and onnxruntime and torch may break a tie
+    # differently on another CPU (seen once: 1 index of 768 at B=3): the parity check's agreement floor.
+    # One other sample changes that item's PointNet++ neighbourhoods, so its outputs move by millimetres;
+    # an item whose samples all agree must match to float32 rounding.
+    agree = out["sample_index"] == ref["sample_index"]
+    assert agree.mean() >= 0.99, agree.mean()
+    same = agree.all(axis=1)
+    np.testing.assert_allclose(out["center"][same], ref["center"][same], atol=1e-5)
+    np.testing.assert_allclose(out["center"][~same], ref["center"][~same], atol=0.02)
     rot = out["rotation"].astype(np.float64)
     np.testing.assert_allclose(
         rot @ np.swapaxes(rot, -1, -2), np.broadcast_to(np.eye(3), rot.shape), atol=1e-5

@@ -77,19 +77,25 @@ def test_smoke_recipe_trains_on_generated_scenes(tmp_path: Path, restore_threads
     for r in records:
         assert all(np.isfinite(v) for v in r.values() if isinstance(v, float))
 
-    # The trained model segments a training scene far better than calling everything background.
+    # The trained model segments its training scenes far better than calling everything the majority
+    # class. Pooled over all six scenes: one cloud of one scene is too few points for a stable figure.
     runner = TorchRunner(run / "checkpoints" / "last.pt", threads=1)
     assert runner.class_names == ["bunny", "pin", "gear"]
-    scene = load_dataset(data)[0]
+    dataset = load_dataset(data)
     rng = np.random.default_rng(0)
-    pick = rng.choice(len(scene.points), runner.num_points, replace=False)
-    out = runner(scene.points[pick][None].astype(np.float32))
-    labels = scene.class_id[pick][out["sample_index"][0]]
-    pred = out["class_logits"][0].argmax(-1)
+    labels_all, pred_all = [], []
+    for i in range(len(dataset)):
+        scene = dataset[i]
+        pick = rng.choice(len(scene.points), runner.num_points, replace=False)
+        out = runner(scene.points[pick][None].astype(np.float32))
+        labels_all.append(scene.class_id[pick][out["sample_index"][0]])
+        pred_all.append(out["class_logits"][0].argmax(-1))
+        assert len(set(out["sample_index"][0].tolist())) == runner.num_samples
+    labels, pred = np.concatenate(labels_all), np.concatenate(pred_all)
     majority = max(float(np.mean(labels == c)) for c in range(4))
     accuracy = float(np.mean(pred == labels))
+    print(f"segmentation accuracy {accuracy:.3f}, majority class {majority:.3f}")
     assert accuracy > majority + 0.3 * (1 - majority), (accuracy, majority)
-    assert len(set(out["sample_index"][0].tolist())) == runner.num_samples
 
     # ... and, through the shared torch-free pipeline (clustering, symmetric averaging, ICP), recovers the
     # poses of visible instances of training scenes far better than chance (~0 at 0.1 x diameter).
