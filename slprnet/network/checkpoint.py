@@ -158,8 +158,8 @@ def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike[str]) -> Non
 def weights_only(checkpoint: Checkpoint) -> Checkpoint:
     """``checkpoint`` without its optimiser, schedule and RNG state: what ``--init`` and export read.
 
-    The shipped weights travel in this form (a third of a training checkpoint's size); a run cannot
-    ``--resume`` from it, only start from it.
+    The shipped weights travel in this form (v0.5: 6.7 MB, its frozen stage's training checkpoint 9.6 MB);
+    a run cannot ``--resume`` from it, only start from it.
     """
     return dataclasses.replace(checkpoint, path=None, optimizer_state=None, scheduler_state=None, rng={})
 

@@ -94,7 +94,6 @@ def test_smoke_recipe_trains_on_generated_scenes(tmp_path: Path, restore_threads
     labels, pred = np.concatenate(labels_all), np.concatenate(pred_all)
     majority = max(float(np.mean(labels == c)) for c in range(4))
     accuracy = float(np.mean(pred == labels))
-    print(f"segmentation accuracy {accuracy:.3f}, majority class {majority:.3f}")
     assert accuracy > majority + 0.3 * (1 - majority), (accuracy, majority)
 
     # ... and, through the shared torch-free pipeline (clustering, symmetric averaging, ICP), recovers the
