@@ -7,7 +7,12 @@ nearest detection of its class within half a diameter:
 
 - ``search did not reach the true pose``: the true pose scores higher — more or better search would find it;
 - ``ranking prefers a wrong pose``: the detection scores at least as high — the score is at fault;
-- ``no detection nearby``: nothing of its class within half a diameter.
+- ``no detection nearby``: nothing of its class within half a diameter, split by whether the network's
+  own instances (the clusters the search starts from, ``icp`` off) had one there:
+  ``network placed it, search lost it`` or ``network missed it``.
+
+Every outcome is also counted per class (``per_class``), and for the wrong poses next to a missed
+instance the median centre error and rotation error (symmetry-aware) are reported.
 
 Writes ``--out`` (default ``benchmarks/model/reports/search_misses_<split>_<scenes>.json``).
 """
@@ -24,6 +29,8 @@ import numpy as np
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.evaluation.runner import MAX_OCCLUSION, THRESHOLD_FACTOR, objects_of_dataset
 from slprnet.geometry.pose_distance import pose_distance_matrix
+from slprnet.geometry.rotations import geodesic_angle
+from slprnet.pipeline.estimator import EstimateOptions
 from slprnet.pipeline.hypotheses import RayIndex, depth_support
 from slprnet.pipeline.preprocess import depth_to_points
 from slprnet.pipeline.refine import SceneCloud
@@ -53,10 +60,27 @@ def main() -> None:
         return support.score(icp.violation_weight, len(surface.points))
 
     table: collections.Counter[str] = collections.Counter()
+    per_class: dict[str, collections.Counter[str]] = collections.defaultdict(collections.Counter)
+    wrong: dict[str, list[tuple[float, float]]] = collections.defaultdict(list)
+
+    def count(name: str, outcome: str) -> None:
+        table[outcome] += 1
+        per_class[name][outcome] += 1
+
+    def rotation_error_deg(R: np.ndarray, R_true: np.ndarray, name: str) -> float:
+        sym = objs[name].symmetry
+        if sym.kind == "revolution":  # only the axis is defined
+            cos = float(np.clip((R @ sym.axis) @ (R_true @ sym.axis), -1.0, 1.0))
+            return float(np.degrees(np.arccos(abs(cos) if sym.flip else cos)))
+        return float(np.min(np.degrees(geodesic_angle(R @ sym.group, R_true[None]))))
+
     for i in range(min(args.scenes, len(ds))):
         sc = ds[i]
         fx, fy, cx, cy = (float(v) for v in sc.intrinsics)
         found = est.estimate_depth(sc.depth, fx, fy, cx, cy, sc.depth_scale).instances
+        placed = est.estimate_depth(
+            sc.depth, fx, fy, cx, cy, sc.depth_scale, EstimateOptions(icp=False, min_score=0.0)
+        ).instances
         scene = SceneCloud(depth_to_points(sc.depth, fx, fy, cx, cy, sc.depth_scale))
         for j in range(sc.num_instances):
             if sc.inst_occlusion[j] > MAX_OCCLUSION:
@@ -74,22 +98,40 @@ def main() -> None:
                     o.symmetry,
                 )
                 if dist.min() < THRESHOLD_FACTOR * o.diameter_m:
-                    table["found"] += 1
+                    count(name, "found")
                     continue
             near = [k for k in mine if np.linalg.norm(k.t - sc.inst_t[j]) < 0.5 * o.diameter_m]
             if not near:
-                table["no detection nearby"] += 1
+                seeded = any(
+                    k.class_name == name and np.linalg.norm(k.t - sc.inst_t[j]) < 0.5 * o.diameter_m
+                    for k in placed
+                )
+                count(name, "network placed it, search lost it" if seeded else "network missed it")
                 continue
             k = min(near, key=lambda k: float(np.linalg.norm(k.t - sc.inst_t[j])))
+            wrong[name].append(
+                (
+                    float(np.linalg.norm(k.t - sc.inst_t[j]) / o.diameter_m),
+                    rotation_error_deg(k.R, sc.inst_R[j], name),
+                )
+            )
             truth = depth_score(scene, sc.inst_R[j], sc.inst_t[j], name)
             if truth > depth_score(scene, k.R, k.t, name):
-                table["search did not reach the true pose"] += 1
+                count(name, "search did not reach the true pose")
             else:
-                table["ranking prefers a wrong pose"] += 1
+                count(name, "ranking prefers a wrong pose")
     report = {
         "command": f"python benchmarks/model/search_misses.py --data {args.data} --scenes {args.scenes}",
         "visible_instances": sum(table.values()),
         "outcomes": dict(table),
+        "per_class": {name: dict(c) for name, c in sorted(per_class.items())},
+        "wrong_poses_median_centre_error_diameters_rotation_error_deg": {
+            name: [round(float(np.median(np.asarray(errs)[:, c])), 3 - 2 * c) for c in (0, 1)]
+            for name, errs in sorted(wrong.items())
+        },
+        "wrong_poses_rotation_error_deg": {
+            name: sorted(round(e[1]) for e in errs) for name, errs in sorted(wrong.items())
+        },
     }
     out = args.out or Path(f"benchmarks/model/reports/search_misses_{args.data.name}_{args.scenes}.json")
     out.write_text(json.dumps(report, indent=2) + "\n")

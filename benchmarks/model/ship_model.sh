@@ -13,6 +13,11 @@
 #   frozen  the pose network alone behind that sampler, frozen (train.freeze_sampler): it learns on the
 #           points it will be fed at inference: configs/shipped-v5.json
 #
+# Not in the default steps: `cycle`, a second and lower cosine cycle behind the frozen sampler from the
+# frozen stage's end (configs/shipped-v6.json; STEPS=cycle, then RUN=runs/shipped-v6 STEPS="export eval").
+# Measured on 2026-12-18 against v0.6.0 on the same bins: AP 0.770 / 0.674 (single / mixed) vs 0.783 /
+# 0.697, so it is not shipped (benchmarks/model/README.md).
+#
 #   bash benchmarks/model/ship_model.sh            # all steps
 #   STEPS="export eval" bash benchmarks/model/ship_model.sh   # some steps (data/runs already there)
 #
@@ -29,7 +34,9 @@ JOIN_RUN=${JOIN_RUN:-runs/shipped-v5-join}
 JOIN_CONFIG=${JOIN_CONFIG:-configs/shipped-v5-join.json}
 RUN=${RUN:-runs/shipped-v5}
 CONFIG=${CONFIG:-configs/shipped-v5.json}
-VERSION=${VERSION:-0.5.0}
+CYCLE_RUN=${CYCLE_RUN:-runs/shipped-v6}
+CYCLE_CONFIG=${CYCLE_CONFIG:-configs/shipped-v6.json}
+VERSION=${VERSION:-0.6.0}
 STEPS=${STEPS:-"data pose join frozen export eval"}
 ART=model_export/artifacts
 # Parity tolerance of the continuous outputs (relative to their largest value). The rotation output is
@@ -67,10 +74,14 @@ if has join; then
   train "$JOIN_RUN" --config "$JOIN_CONFIG" --init "$POSE_RUN/checkpoints/last.pt"
 fi
 if has frozen; then
-  # v0.5.0 stopped after 1000 of the schedule's 1500 steps (a frozen step took 1.4 s on the machine of that
-  # session, twice the 0.7 s measured before, and the session's time ran short); --stop-after keeps the
-  # 1500-step cosine schedule, so RESUME=1 FROZEN_STOP_AFTER=500 STEPS=frozen runs the rest.
-  train "$RUN" --config "$CONFIG" --init "$JOIN_RUN/checkpoints/last.pt" --stop-after "${FROZEN_STOP_AFTER:-1000}"
+  # v0.5.0 shipped this stage after 1000 of its 1500 steps (the session's time ran short); v0.6.0 after all
+  # 1500 (resumed with --stop-after 500). FROZEN_STOP_AFTER=N stops after N steps of the same schedule.
+  stop=()
+  if [[ -n "${FROZEN_STOP_AFTER:-}" ]]; then stop=(--stop-after "$FROZEN_STOP_AFTER"); fi
+  train "$RUN" --config "$CONFIG" --init "$JOIN_RUN/checkpoints/last.pt" "${stop[@]}"
+fi
+if has cycle; then
+  train "$CYCLE_RUN" --config "$CYCLE_CONFIG" --init "$RUN/checkpoints/last.pt"
 fi
 
 if has export; then
@@ -83,6 +94,10 @@ if has eval; then
     "$SLPRNET" eval --model "$ART/slprnet.onnx" --data "data/$split" --out "$REPORTS/slprnet_$split" \
       --threads 2 --limit "${LIMIT:-20}"
   done
+  # With each bin's part class as the request's class filter (a cell that knows its bin): the Siléane
+  # one-object setting, and what passing `classes` buys an integrator.
+  "$SLPRNET" eval --model "$ART/slprnet.onnx" --data data/test_single --out "$REPORTS/slprnet_test_single_known" \
+    --threads 2 --limit "${LIMIT:-20}" --known-classes
   # The card carries the metrics of the single-class hard split (Siléane style, one object per bin).
   "$SLPRNET" export --checkpoint "$RUN/checkpoints/last.pt" --out "$ART/slprnet.onnx" --version "$VERSION" \
     --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL" \

@@ -45,6 +45,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--points", type=int, default=None, help="K, the points the sampler keeps (default: the model's)"
     )
+    parser.add_argument(
+        "--known-classes",
+        action="store_true",
+        help="pass each scene's part classes (its ground-truth instances' classes, as a bin manifest "
+        "lists them) as the class filter; in single-class bins, the Siléane one-object setting",
+    )
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N scenes")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
     parser.add_argument(
@@ -87,7 +93,9 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
             )
         except (FileNotFoundError, ValueError) as exc:
             raise CliError(str(exc)) from None
-        return SlprnetDetector(estimator, icp=not args.no_icp), str(model)
+        return SlprnetDetector(estimator, icp=not args.no_icp, known_classes=args.known_classes), str(model)
+    if args.known_classes:
+        raise CliError(f"--known-classes applies to --method slprnet, not {args.method}")
     from slprnet.evaluation import baselines
 
     return baselines.make_detector(args.method, icp=not args.no_icp), None

@@ -7,6 +7,7 @@ ICP, the model's own resampling to N).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -81,12 +82,27 @@ def load_estimator(
 
 
 class SlprnetDetector:
-    """SLPRNet through the shared inference pipeline."""
+    """SLPRNet through the shared inference pipeline.
 
-    def __init__(self, estimator: PoseEstimator, icp: bool = True, name: str = "slprnet") -> None:
+    Args:
+        estimator: the pipeline.
+        icp: refine (and search) poses.
+        name: the method's name in reports.
+        known_classes: send each scene's part classes (those of its ground-truth instances, what a cell's
+            bin manifest lists) as the request's class filter, as an integrator who knows the bin's
+            contents does (``classes=`` in the API). In a single-class bin this is the Siléane setting of a
+            detector for one object; it also skips the search as other classes.
+    """
+
+    def __init__(
+        self, estimator: PoseEstimator, icp: bool = True, name: str = "slprnet", known_classes: bool = False
+    ) -> None:
         self.estimator = estimator
         self.options = EstimateOptions(icp=icp)
+        self.known_classes = known_classes
         self.name = name if icp else f"{name} (no ICP)"
+        if known_classes:
+            self.name += " (bin classes known)"
 
     def describe(self) -> dict[str, object]:
         """The settings that decide the poses, for the report."""
@@ -99,6 +115,7 @@ class SlprnetDetector:
             "search_iterations": icp.search_iterations,
             "alternative_class_prob": self.estimator.config.alternative_class_prob,
             "passes": self.estimator.config.passes,
+            "known_classes": self.known_classes,
             # An ONNX model has the learned sampler fused in.
             "sampler": str(getattr(self.estimator.runner, "sampler", "learned")),
             "points": self.estimator.model_info.k,
@@ -108,7 +125,13 @@ class SlprnetDetector:
 
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:
         fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
-        result = self.estimator.estimate_depth(scene.depth, fx, fy, cx, cy, scene.depth_scale, self.options)
+        options = self.options
+        if self.known_classes:
+            present = {class_names[int(c) - 1] for c in scene.inst_class}
+            # A part the model does not know is one it cannot find: the filter names the others only.
+            known = [name for name in self.estimator.model_info.class_names if name in present]
+            options = dataclasses.replace(options, classes=known)
+        result = self.estimator.estimate_depth(scene.depth, fx, fy, cx, cy, scene.depth_scale, options)
         return [
             Detection(inst.class_name, inst.R, inst.t, float(inst.score))
             for inst in result.instances

@@ -94,6 +94,36 @@ def start_rotations(symmetry: Symmetry, n: int) -> np.ndarray:
     return super_fibonacci_rotations(int(n))
 
 
+def offset_centres(t: np.ndarray, offset_m: float) -> np.ndarray:
+    """Six start centres around a predicted centre: ``offset_m`` either way along the camera ray through
+    it and along two directions across that ray.
+
+    Why: the network's centre of a part whose centroid lies off its surface (an L bracket, a flat brick
+    seen on edge) is often a quarter of a diameter off, and ICP from there settles on a flipped pose
+    whose centroid sits near the start (see :class:`~slprnet.pipeline.types.IcpConfig`).
+
+    Args:
+        t: ``(3,)`` centre, camera frame (the camera at the origin).
+        offset_m: the shift, metres, ``> 0``.
+
+    Returns:
+        ``(6, 3)`` centres.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    if t.shape != (3,):
+        raise ValueError(f"t must have shape (3,), got {t.shape}")
+    if not offset_m > 0:
+        raise ValueError(f"offset_m must be positive, got {offset_m}")
+    norm = np.linalg.norm(t)
+    ray = t / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
+    # Any vector not parallel to the ray gives the first direction across it.
+    helper = np.array([1.0, 0.0, 0.0]) if abs(ray[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    across = np.cross(ray, helper)
+    across /= np.linalg.norm(across)
+    axes = np.stack([ray, across, np.cross(ray, across)])
+    return t + offset_m * np.concatenate([axes, -axes])
+
+
 @dataclass(frozen=True)
 class DepthSupport:
     """Outcome of the depth test of one pose: counts of camera-facing model samples."""
@@ -248,8 +278,10 @@ def search_pose(
     iterations: int,
     tolerance_m: float,
     violation_weight: float,
+    start_centres: np.ndarray | None = None,
 ) -> list[SearchResult]:
-    """Rounds of point-to-point ICP from every start rotation at centre ``t0``, best results surviving.
+    """Rounds of point-to-point ICP from every start rotation at centre ``t0`` (or at its own centre, see
+    ``start_centres``), best results surviving.
 
     Round ``i`` runs ICP with correspondence distance ``distance_factors[i]`` diameters from the poses the
     previous round left (the starts, in round 0) and keeps the best ``survivors[i]`` by depth-test score:
@@ -268,6 +300,8 @@ def search_pose(
         iterations: ICP iterations per pose and round.
         tolerance_m: depth-test tolerance.
         violation_weight: weight of a violation against an inlier in the score.
+        start_centres: optional ``(H, 3)`` centre of each start (default: all at ``t0``); the
+            neighbourhood poses must stay in is still ``t0``'s.
 
     Returns:
         Up to ``survivors[-1]`` results, best first; poses that left the neighbourhood of ``t0`` (half a
@@ -275,13 +309,19 @@ def search_pose(
     """
     if starts.ndim != 3 or starts.shape[1:] != (3, 3):
         raise ValueError(f"starts must have shape (H, 3, 3), got {starts.shape}")
+    t0 = np.asarray(t0, dtype=np.float64)
+    if start_centres is None:
+        start_centres = np.broadcast_to(t0, (len(starts), 3))
+    elif np.shape(start_centres) != (len(starts), 3):
+        raise ValueError(
+            f"start_centres must have shape ({len(starts)}, 3) like starts, got {np.shape(start_centres)}"
+        )
     if len(distance_factors) == 0 or len(distance_factors) != len(survivors):
         raise ValueError(
             f"distance_factors and survivors need the same, non-zero length, got {distance_factors} and "
             f"{survivors}"
         )
-    t0 = np.asarray(t0, dtype=np.float64)
-    poses = [(R, t0) for R in starts]
+    poses = [(R, np.asarray(c, dtype=np.float64)) for R, c in zip(starts, start_centres, strict=True)]
     results: list[SearchResult] = []
     for factor, keep in zip(distance_factors, survivors, strict=True):
         results = _icp_round(
@@ -357,9 +397,16 @@ def search_instance(
     target = scene_target(crop, diameter_m, config.search_voxel_factor, config)
     tolerance = max(config.depth_tolerance_factor * diameter_m, config.min_distance_m)
     step = max(len(surface.points) // config.search_samples, 1)
+    t = np.asarray(t, dtype=np.float64)
     starts = np.concatenate(
         [np.asarray(R, dtype=np.float64)[None], start_rotations(symmetry, config.search_starts)]
     )
+    centres = np.broadcast_to(t, (len(starts), 3))
+    if config.search_offset_factor > 0 and config.search_offset_starts > 0:
+        shifted = offset_centres(t, config.search_offset_factor * diameter_m)
+        rotations = start_rotations(symmetry, config.search_offset_starts)
+        starts = np.concatenate([starts, np.tile(rotations, (len(shifted), 1, 1))])
+        centres = np.concatenate([centres, np.repeat(shifted, len(rotations), axis=0)])
     candidates = search_pose(
         target,
         rays,
@@ -373,6 +420,7 @@ def search_instance(
         config.search_iterations,
         tolerance,
         config.violation_weight,
+        start_centres=centres,
     )
     return SearchOutcome(candidates, rays, tolerance, step)
 

@@ -217,6 +217,17 @@ class IcpConfig:
             the part's radius 0.5 plus the network's translation error).
         search_voxel_factor: voxel size the searched scene points are thinned to.
         search_keep: best search results refined coarse-to-fine; the best after refinement is returned.
+        search_offset_factor, search_offset_starts: the search also starts ``search_offset_starts``
+            rotations (asymmetric count, fewer for symmetric objects as for ``search_starts``) from each of
+            six centres shifted by this factor along and across the camera ray
+            (:func:`slprnet.pipeline.hypotheses.offset_centres`); all starts compete in the same rounds.
+            0 turns it off. Why it exists: of the visible parts v0.5 missed in the first 20 hard
+            test_single bins, 56 of 88 were poses the depth test prefers but the search never reached,
+            most of them brackets and bricks flipped 90-180 degrees around a network centre 0.14-0.29
+            diameters off (``benchmarks/model/search_misses.py --scenes 20``). Why it is off: on those
+            bins (``sweep_search.py``, 3 passes) 0.15 with 24 starts gives AP 0.760 vs 0.768 at 20.6 vs
+            10.2 s per bin: brackets and gears gain what candlesticks lose, as more starts also give the
+            depth test more wrong poses to prefer.
         refine_score_ratio: of those, only the ones whose search score reaches this fraction of the best
             one's are refined (the refinement's generalized ICP is the costliest step of the pipeline; a
             candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``. First
@@ -257,6 +268,8 @@ class IcpConfig:
     search_crop_factor: float = 0.8
     search_voxel_factor: float = 0.02
     search_keep: int = 3
+    search_offset_factor: float = 0.0
+    search_offset_starts: int = 24
     refine_score_ratio: float = 0.0
     depth_tolerance_factor: float = 0.02
     violation_weight: float = 2.0
@@ -289,6 +302,11 @@ class IcpConfig:
             )
         if self.search_keep < 1:
             raise ValueError(f"search_keep must be >= 1, got {self.search_keep}")
+        if self.search_offset_factor < 0 or self.search_offset_starts < 0:
+            raise ValueError(
+                f"search_offset_factor and search_offset_starts must be >= 0, got "
+                f"{self.search_offset_factor} and {self.search_offset_starts}"
+            )
         if not 0.0 <= self.refine_score_ratio <= 1.0:
             raise ValueError(f"refine_score_ratio must lie in [0, 1], got {self.refine_score_ratio}")
 

@@ -202,6 +202,7 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
         "search_iterations": 100,
         "alternative_class_prob": 0.05,
         "passes": 1,
+        "known_classes": False,
         "sampler": "learned",
         "roi": None,  # the exported test model was not trained on crops
     }
@@ -212,6 +213,37 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
     assert "--search-starts must be >= 0" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "bad"), "--passes", "0"]) != 0
     assert "--passes must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_known_classes_filter_each_scene_by_its_manifest(exported: Exported, tmp_path: Path) -> None:
+    """``slprnet eval --known-classes``: each scene is estimated with its ground-truth classes as the
+    request's class filter (the test model is biased towards its first class, so without the filter a
+    bin that holds only the second class still gets detections of the first)."""
+    import dataclasses
+
+    from slprnet.evaluation.detectors import SlprnetDetector, load_estimator
+    from slprnet.pipeline.types import IcpConfig, PostprocessConfig
+
+    config = PostprocessConfig(passes=1, icp=IcpConfig(search_starts=0))
+    estimator = load_estimator(exported.onnx, threads=1, config=config)
+    names = list(estimator.model_info.class_names)
+    scene = load_dataset(exported.scenes)[0]
+    second_only = dataclasses.replace(scene, inst_class=np.full_like(scene.inst_class, 2))
+    plain = SlprnetDetector(estimator, icp=False).detect(second_only, names)
+    known = SlprnetDetector(estimator, icp=False, known_classes=True).detect(second_only, names)
+    assert {d.class_name for d in plain} - {names[1]}, "the test model should detect its first class"
+    assert {d.class_name for d in known} <= {names[1]}
+    assert [d.t.tolist() for d in known] == [d.t.tolist() for d in plain if d.class_name == names[1]]
+    # Through the command line: the report says so, and the baselines refuse the flag.
+    base = ["eval", "--model", str(exported.onnx), "--data", str(exported.scenes), "--limit", "1"]
+    base += ["--no-plots", "--threads", "1", "--search-starts", "0", "--passes", "1", "--known-classes"]
+    rc, _ = _run([*base, "--out", str(tmp_path / "r")])
+    assert rc == 0
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert report["method_params"]["known_classes"] is True
+    assert report["method"] == "slprnet (bin classes known)"
+    assert main([*base, "--out", str(tmp_path / "bad"), "--method", "ppf"]) != 0
     assert not (tmp_path / "bad").exists()
 
 

@@ -14,7 +14,9 @@ from slprnet.pipeline.hypotheses import (
     RayIndex,
     depth_support,
     fibonacci_directions,
+    offset_centres,
     search_and_refine,
+    search_pose,
     start_rotations,
 )
 from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
@@ -42,6 +44,25 @@ def test_start_rotations_follow_the_symmetry() -> None:
     assert flip[:, 2].min() >= 0.0  # an axis and its opposite are the same pose
     with pytest.raises(ValueError, match="positive integer"):
         start_rotations(Symmetry.none(), 0)
+
+
+def test_offset_centres_lie_along_and_across_the_ray() -> None:
+    t = np.array([0.1, -0.05, 0.7])
+    centres = offset_centres(t, 0.02)
+    assert centres.shape == (6, 3)
+    shifts = centres - t
+    np.testing.assert_allclose(np.linalg.norm(shifts, axis=1), 0.02, atol=1e-12)
+    ray = t / np.linalg.norm(t)
+    np.testing.assert_allclose(shifts[[0, 3]] @ ray, [0.02, -0.02], atol=1e-12)  # away from / towards
+    np.testing.assert_allclose(shifts[[1, 2, 4, 5]] @ ray, 0.0, atol=1e-12)  # across the ray
+    assert abs(shifts[1] @ shifts[2]) < 1e-12
+    # A centre on the x axis (the helper direction's own line) still gets two directions across the ray.
+    across = offset_centres(np.array([0.5, 0.0, 0.0]), 0.01)[1:3] - np.array([0.5, 0.0, 0.0])
+    np.testing.assert_allclose(across[:, 0], 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"t must have shape \(3,\), got \(2,\)"):
+        offset_centres(np.zeros(2), 0.01)
+    with pytest.raises(ValueError, match=r"offset_m must be positive, got 0\.0"):
+        offset_centres(t, 0.0)
 
 
 def test_depth_support_classifies_rays() -> None:
@@ -110,6 +131,27 @@ def test_search_recovers_a_pose_icp_alone_cannot(catalog, name: str, turn_deg: f
     assert pose_distance(R1, t1, R_true, t_true, obj.Lambda, obj.symmetry) > 0.1 * obj.diameter_m
 
 
+def test_offset_starts_find_a_bracket_from_a_centre_behind_it(catalog) -> None:
+    """``search_offset_factor``: from a centre a quarter diameter behind the bracket along the camera ray
+    and a rotation flipped 180 degrees (what the CPU-trained network gives brackets), the search from that
+    centre alone settles on a wrong pose; starts from the shifted centres find the part."""
+    obj = catalog.get("bracket")
+    R_true = axis_angle_to_matrix(np.random.default_rng(0).normal(size=3))
+    t_true = np.array([0.01, -0.02, 0.6])
+    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
+    scene = SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
+    surface = SurfaceCache(2000).get(obj)
+    R0 = axis_angle_to_matrix(np.array([np.pi, 0.0, 0.0])) @ R_true
+    t0 = t_true + np.array([0.0, 0.0, 0.25 * obj.diameter_m])
+    errors = {}
+    for factor in (0.0, 0.15):
+        config = IcpConfig(search_offset_factor=factor)
+        result = search_and_refine(scene, R0, t0, surface, obj.diameter_m, obj.symmetry, config)
+        assert result is not None
+        errors[factor] = pose_distance(result[0], result[1], R_true, t_true, obj.Lambda, obj.symmetry)
+    assert errors[0.15] < 0.1 * obj.diameter_m < errors[0.0], errors
+
+
 def test_refinement_skips_candidates_far_behind(catalog, monkeypatch: pytest.MonkeyPatch) -> None:
     """``refine_score_ratio``: candidates whose search score trails the best one's are not refined (the
     real refinement runs; it is only counted), and the best pose is still found."""
@@ -161,3 +203,21 @@ def test_search_config_is_checked() -> None:
         IcpConfig(search_samples=5000)
     with pytest.raises(ValueError, match="search_starts"):
         IcpConfig(search_starts=-1)
+    with pytest.raises(ValueError, match="search_offset_factor and search_offset_starts must be >= 0"):
+        IcpConfig(search_offset_factor=-0.1)
+    with pytest.raises(ValueError, match=r"start_centres must have shape \(2, 3\) like starts, got \(3, 3\)"):
+        search_pose(
+            None,  # type: ignore[arg-type]  # the shapes are checked before anything is read
+            None,  # type: ignore[arg-type]
+            np.zeros((10, 3)),
+            np.zeros((10, 3)),
+            np.stack([np.eye(3)] * 2),
+            np.zeros(3),
+            0.1,
+            (0.25,),
+            (3,),
+            10,
+            0.002,
+            2.0,
+            start_centres=np.zeros((3, 3)),
+        )

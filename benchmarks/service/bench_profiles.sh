@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# `slprnet bench` against a fresh `slprnet serve` per pose profile, one after the other on the same machine,
+# so the profiles' figures are side by side:
+#
+#   default  the shipped settings: pose search on, 3 passes
+#   fast     the network-pose path: SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1
+#
+#   bash benchmarks/service/bench_profiles.sh [OUT_PREFIX]   # writes OUT_PREFIX_{default,fast}.json
+#
+# REQUESTS (default 2; a default-profile request takes ~25 s here) and STREAM_SECONDS (15) size the runs.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+SLPRNET=${SLPRNET:-.venv/bin/slprnet}
+PREFIX=${1:-benchmarks/service/bench}
+REQUESTS=${REQUESTS:-2}
+STREAM_SECONDS=${STREAM_SECONDS:-15}
+HTTP_PORT=${HTTP_PORT:-18000}
+GRPC_PORT=${GRPC_PORT:-15051}
+
+bench_profile() {
+  local name=$1
+  shift
+  env "$@" SLPRNET_HTTP_PORT="$HTTP_PORT" SLPRNET_GRPC_PORT="$GRPC_PORT" SLPRNET_ACCESS_LOG=false \
+    "$SLPRNET" serve > "/tmp/slprnet_bench_$name.log" 2>&1 &
+  local server=$!
+  # The server is ready once warm-up ran; a server that died is an error, not a wait until the deadline.
+  for _ in $(seq 1 120); do
+    if curl -sf "http://127.0.0.1:$HTTP_PORT/readyz" > /dev/null; then break; fi
+    if ! kill -0 "$server" 2> /dev/null; then
+      echo "server of profile $name exited; log: /tmp/slprnet_bench_$name.log" >&2
+      exit 1
+    fi
+    sleep 1
+  done
+  local tmp="$PREFIX.$name.partial"
+  if ! "$SLPRNET" bench --http "http://127.0.0.1:$HTTP_PORT" --grpc "127.0.0.1:$GRPC_PORT" \
+    --requests "$REQUESTS" --warmup 1 --stream-seconds "$STREAM_SECONDS" --json > "$tmp"; then
+    kill "$server"
+    wait "$server" || true
+    rm -f "$tmp"
+    echo "bench of profile $name failed" >&2
+    exit 1
+  fi
+  kill "$server"
+  wait "$server" || true
+  mv "$tmp" "${PREFIX}_$name.json"
+  echo "wrote ${PREFIX}_$name.json"
+}
+
+bench_profile default
+bench_profile fast SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1
