@@ -29,7 +29,7 @@ import numpy as np
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.evaluation.runner import MAX_OCCLUSION, THRESHOLD_FACTOR, objects_of_dataset
 from slprnet.geometry.pose_distance import pose_distance_matrix
-from slprnet.geometry.rotations import geodesic_angle
+from slprnet.geometry.symmetry import rotation_error_deg
 from slprnet.pipeline.estimator import EstimateOptions
 from slprnet.pipeline.hypotheses import RayIndex, depth_support
 from slprnet.pipeline.preprocess import depth_to_points
@@ -66,13 +66,6 @@ def main() -> None:
     def count(name: str, outcome: str) -> None:
         table[outcome] += 1
         per_class[name][outcome] += 1
-
-    def rotation_error_deg(R: np.ndarray, R_true: np.ndarray, name: str) -> float:
-        sym = objs[name].symmetry
-        if sym.kind == "revolution":  # only the axis is defined
-            cos = float(np.clip((R @ sym.axis) @ (R_true @ sym.axis), -1.0, 1.0))
-            return float(np.degrees(np.arccos(abs(cos) if sym.flip else cos)))
-        return float(np.min(np.degrees(geodesic_angle(R @ sym.group, R_true[None]))))
 
     for i in range(min(args.scenes, len(ds))):
         sc = ds[i]
@@ -112,7 +105,7 @@ def main() -> None:
             wrong[name].append(
                 (
                     float(np.linalg.norm(k.t - sc.inst_t[j]) / o.diameter_m),
-                    rotation_error_deg(k.R, sc.inst_R[j], name),
+                    rotation_error_deg(k.R, sc.inst_R[j], o.symmetry),
                 )
             )
             truth = depth_score(scene, sc.inst_R[j], sc.inst_t[j], name)

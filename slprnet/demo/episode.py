@@ -33,8 +33,7 @@ from slprnet.demo.draw import camera_view, save_gif, save_png, strip
 from slprnet.demo.picking import ObservedPart, Picker, PickerConfig
 from slprnet.demo.world import PALETTE, BinPickingCell, Capture, Part
 from slprnet.geometry.pose_distance import pose_distance
-from slprnet.geometry.rotations import geodesic_angle
-from slprnet.geometry.symmetry import Symmetry
+from slprnet.geometry.symmetry import rotation_error_deg
 
 __all__ = [
     "DemoConfig",
@@ -96,19 +95,6 @@ def demo_scene_config(objects: Sequence[Any]) -> Any:
     from slprnet.scenes.generator import apply_preset, hard_bin
 
     return apply_preset("hard", objects, {"bin": hard_bin(objects)})
-
-
-def rotation_error_deg(R_est: npt.ArrayLike, R_true: npt.ArrayLike, symmetry: Symmetry) -> float:
-    """Smallest rotation between ``R_est`` (3, 3) and any pose equivalent to ``R_true`` (3, 3), degrees."""
-    a, b = np.asarray(R_est, dtype=np.float64), np.asarray(R_true, dtype=np.float64)
-    if symmetry.kind == "revolution":
-        axis = np.asarray(symmetry.axis, dtype=np.float64)
-        cos = float(np.clip((a @ axis) @ (b @ axis), -1.0, 1.0))
-        if symmetry.flip:
-            cos = abs(cos)
-        return float(np.degrees(np.arccos(cos)))
-    angles = geodesic_angle(a[None], b[None] @ np.asarray(symmetry.group))
-    return float(np.degrees(np.min(angles)))
 
 
 def pose_errors(spec: Any, T_est: npt.ArrayLike, T_true: npt.ArrayLike) -> dict[str, Any]:

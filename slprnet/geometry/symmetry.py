@@ -44,11 +44,12 @@ from slprnet.geometry.rotations import (
     FloatArray,
     _as_float_array,
     axis_angle_to_matrix,
+    geodesic_angle,
     matrix_to_axis_angle,
     project_to_rotation,
 )
 
-__all__ = ["Symmetry", "SymmetryKind", "parse_symmetry"]
+__all__ = ["Symmetry", "SymmetryKind", "parse_symmetry", "rotation_error_deg"]
 
 SymmetryKind = Literal["none", "finite", "revolution"]
 _KINDS: tuple[str, ...] = get_args(SymmetryKind)
@@ -446,3 +447,23 @@ def parse_symmetry(spec: str) -> Symmetry:
         group = _cyclic(axis, n) if head == "cyclic" else _dihedral(axis, n)
         return Symmetry.finite(group, axis=axis)
     raise bad(f"unknown kind {head!r}")
+
+
+def rotation_error_deg(R_est: npt.ArrayLike, R_true: npt.ArrayLike, symmetry: Symmetry) -> float:
+    """Smallest rotation between ``R_est`` (3, 3) and any pose equivalent to ``R_true`` (3, 3) under
+    ``symmetry``, in degrees; for a revolution object, the angle between the two axes.
+
+    Raises:
+        ValueError: a rotation whose shape is not (3, 3).
+    """
+    a, b = np.asarray(R_est, dtype=np.float64), np.asarray(R_true, dtype=np.float64)
+    if a.shape != (3, 3) or b.shape != (3, 3):
+        raise ValueError(f"R_est and R_true must have shape (3, 3), got {a.shape} and {b.shape}")
+    if symmetry.kind == "revolution":
+        axis = np.asarray(symmetry.axis, dtype=np.float64)
+        cos = float(np.clip((a @ axis) @ (b @ axis), -1.0, 1.0))
+        if symmetry.flip:
+            cos = abs(cos)
+        return float(np.degrees(np.arccos(cos)))
+    angles = geodesic_angle(a[None], b[None] @ np.asarray(symmetry.group))
+    return float(np.degrees(np.min(angles)))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from slprnet.geometry.rotations import axis_angle_to_matrix, random_rotations
-from slprnet.geometry.symmetry import Symmetry, parse_symmetry
+from slprnet.geometry.symmetry import Symmetry, parse_symmetry, rotation_error_deg
 
 EX, EY, EZ = np.eye(3)
 
@@ -219,3 +219,14 @@ def test_group_is_symmetry_of_rotated_frame_invariants() -> None:
             np.testing.assert_allclose(g @ lam @ g.T, lam, atol=1e-12)
     R = random_rotations(1, np.random.default_rng(0))[0]
     assert not in_group(R, parse_symmetry("box").group)
+
+
+def test_rotation_error_is_taken_up_to_the_symmetry() -> None:
+    R = axis_angle_to_matrix(np.array([0.3, -0.2, 0.5]))
+    box = parse_symmetry("box")
+    turn = axis_angle_to_matrix(np.array([0.0, 0.0, 0.4]))
+    assert rotation_error_deg(R @ box.group[2] @ turn, R, box) == pytest.approx(np.degrees(0.4), abs=1e-6)
+    assert rotation_error_deg(R @ turn, R, parse_symmetry("revolution:z")) == pytest.approx(0.0, abs=1e-6)
+    assert rotation_error_deg(R @ turn, R, Symmetry.none()) == pytest.approx(np.degrees(0.4), abs=1e-6)
+    with pytest.raises(ValueError, match=r"must have shape \(3, 3\), got \(3,\) and \(3, 3\)"):
+        rotation_error_deg(np.zeros(3), R, box)
