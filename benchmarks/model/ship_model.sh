@@ -36,7 +36,7 @@ RUN=${RUN:-runs/shipped-v5}
 CONFIG=${CONFIG:-configs/shipped-v5.json}
 CYCLE_RUN=${CYCLE_RUN:-runs/shipped-v6}
 CYCLE_CONFIG=${CYCLE_CONFIG:-configs/shipped-v6.json}
-VERSION=${VERSION:-0.6.0}
+VERSION=${VERSION:-0.6.1}
 STEPS=${STEPS:-"data pose join frozen export eval"}
 ART=model_export/artifacts
 # Parity tolerance of the continuous outputs (relative to their largest value). The rotation output is

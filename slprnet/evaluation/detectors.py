@@ -113,7 +113,9 @@ class SlprnetDetector:
             "search_starts": icp.search_starts if self.options.icp else 0,
             "search_keep": icp.search_keep,
             "search_iterations": icp.search_iterations,
+            "search_self_occlusion": icp.search_self_occlusion,
             "alternative_class_prob": self.estimator.config.alternative_class_prob,
+            "alternative_refine_ratio": self.estimator.config.alternative_refine_ratio,
             "passes": self.estimator.config.passes,
             "known_classes": self.known_classes,
             # An ONNX model has the learned sampler fused in.

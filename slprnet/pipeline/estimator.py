@@ -430,9 +430,15 @@ class PoseEstimator:
                     searched.append((index, spec, surface, outcome))
             if not searched:
                 return None
+            areas = [s[3].explained_area(s[2], icp.violation_weight) for s in searched]
             if self.config.alternative_choice == "searched":
                 # The class is chosen on the search's fits; only the winner pays for refinement.
-                searched = [max(searched, key=lambda s: s[3].explained_area(s[2], icp.violation_weight))]
+                searched = [searched[int(np.argmax(areas))]]
+            elif self.config.alternative_refine_ratio > 0 and len(searched) > 1:
+                lead = max(areas)
+                if lead > 0:
+                    ratio = self.config.alternative_refine_ratio
+                    searched = [s for s, area in zip(searched, areas, strict=True) if area >= ratio * lead]
             best: Instance | None = None
             best_area = -np.inf
             for index, spec, surface, outcome in searched:

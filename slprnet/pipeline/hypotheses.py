@@ -6,7 +6,8 @@ origin of the scene cloud's frame and looks along +z. Rotations act on column ve
 Why: ICP refines a pose only from inside its basin (about 30-45 degrees), and a network trained on a 2-core
 CPU places instances well (class and centre) long before it regresses their rotations well. So for every
 detected instance a set of start rotations spread over the object's symmetry quotient is tried from the
-network's centre, each refined by a few point-to-point ICP iterations against the camera-facing model side,
+network's centre, each refined by a few point-to-point ICP iterations against the model side the camera
+sees under it (facing the camera and not hidden by the part itself, ``IcpConfig.search_self_occlusion``),
 and the results are ranked by how well they explain the depth data (:func:`depth_support`). The network's
 own rotation is always one of the starts, so a good network loses nothing.
 
@@ -27,6 +28,7 @@ score thresholds act on.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -216,6 +218,10 @@ def depth_support(rays: RayIndex, model_points_camera: np.ndarray, tolerance_m: 
     return DepthSupport(inliers, occluded, violations, int(np.count_nonzero(~seen)))
 
 
+# Which of the search's model samples (S,) a camera at the origin sees under a pose (R (3, 3), t (3,)).
+VisibleSamples = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
 @dataclass(frozen=True)
 class SearchResult:
     """Best pose of a multi-start search: ``R (3, 3)``, ``t (3,)``, its depth-test score and support."""
@@ -238,12 +244,18 @@ def _icp_round(
     t_ref: np.ndarray,
     tolerance_m: float,
     violation_weight: float,
+    seen: VisibleSamples | None = None,
 ) -> list[SearchResult]:
     criteria = _REG.ICPConvergenceCriteria(max_iteration=int(iterations))
     estimation = _REG.TransformationEstimationPointToPoint()
+    if seen is None:
+
+        def seen(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+            return facing_mask(model_points, model_normals, R, t)
+
     results: list[SearchResult] = []
     for R0, t0 in poses:
-        mask = facing_mask(model_points, model_normals, R0, t0)
+        mask = seen(R0, t0)
         if np.count_nonzero(mask) < 10:
             continue
         T0 = np.eye(4)
@@ -256,7 +268,7 @@ def _icp_round(
         R, t = T[:3, :3], T[:3, 3]
         if not np.all(np.isfinite(T)) or np.linalg.norm(t - t_ref) > max_shift_m:
             continue
-        facing = model_points[facing_mask(model_points, model_normals, R, t)]
+        facing = model_points[seen(R, t)]
         support = depth_support(rays, facing @ R.T + t, tolerance_m)
         results.append(
             SearchResult(R.copy(), t.copy(), support.score(violation_weight, len(model_points)), support)
@@ -279,6 +291,7 @@ def search_pose(
     tolerance_m: float,
     violation_weight: float,
     start_centres: np.ndarray | None = None,
+    seen: VisibleSamples | None = None,
 ) -> list[SearchResult]:
     """Rounds of point-to-point ICP from every start rotation at centre ``t0`` (or at its own centre, see
     ``start_centres``), best results surviving.
@@ -302,6 +315,8 @@ def search_pose(
         violation_weight: weight of a violation against an inlier in the score.
         start_centres: optional ``(H, 3)`` centre of each start (default: all at ``t0``); the
             neighbourhood poses must stay in is still ``t0``'s.
+        seen: which of ``model_points`` the camera sees under a pose, for ICP's source and the depth
+            test (default: the camera-facing ones, by their normals).
 
     Returns:
         Up to ``survivors[-1]`` results, best first; poses that left the neighbourhood of ``t0`` (half a
@@ -336,6 +351,7 @@ def search_pose(
             t0,
             tolerance_m,
             violation_weight,
+            seen,
         )[: max(int(keep), 0)]
         poses = [(r.R, r.t) for r in results]
     return results
@@ -407,6 +423,12 @@ def search_instance(
         rotations = start_rotations(symmetry, config.search_offset_starts)
         starts = np.concatenate([starts, np.tile(rotations, (len(shifted), 1, 1))])
         centres = np.concatenate([centres, np.repeat(shifted, len(rotations), axis=0)])
+    seen: VisibleSamples | None = None
+    if config.search_self_occlusion:
+
+        def seen(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+            return surface.visible(R, t, config.facing_cos, step=step)
+
     candidates = search_pose(
         target,
         rays,
@@ -421,6 +443,7 @@ def search_instance(
         tolerance,
         config.violation_weight,
         start_centres=centres,
+        seen=seen,
     )
     return SearchOutcome(candidates, rays, tolerance, step)
 

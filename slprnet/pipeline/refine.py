@@ -119,7 +119,9 @@ class ModelSurface:
             self._typical[key] = value
         return value
 
-    def visible(self, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0, tol_m: float = 5e-4) -> np.ndarray:
+    def visible(
+        self, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0, tol_m: float = 5e-4, step: int = 1
+    ) -> np.ndarray:
         """Which samples a camera at the origin sees under pose ``(R, t)``: facing it and not hidden by
         another part of the model (a mug's inside, a bowl's far wall).
 
@@ -128,17 +130,22 @@ class ModelSurface:
             cos_min: minimum cosine between the normal and the direction to the camera.
             tol_m: a sample counts as unoccluded when the first surface hit on its ray from the camera lies
                 within this distance of it.
+            step: judge only every ``step``-th sample (``points[::step]``), e.g. the pose search's subset;
+                the same as slicing the full mask, with ``step`` times fewer rays cast.
 
         Returns:
-            (S,) bool.
+            (ceil(S / step),) bool.
         """
-        mask = camera_facing(self, R, t, cos_min)
+        if int(step) != step or step < 1:
+            raise ValueError(f"step must be a positive integer, got {step!r}")
+        points = self.points[:: int(step)]
+        mask = facing_mask(points, self.normals[:: int(step)], R, t, cos_min)
         if self._mesh is None or not np.any(mask):
             return mask
         # Cast from the camera centre, expressed in the object frame, towards each facing sample. The
         # direction is unnormalised, so the hit parameter is 1 exactly at the sample.
         camera = -np.asarray(R).T @ np.asarray(t)
-        targets = self.points[mask]
+        targets = points[mask]
         dirs = targets - camera
         rays = np.concatenate([np.broadcast_to(camera, dirs.shape), dirs], axis=1).astype(np.float32)
         with self._lock:

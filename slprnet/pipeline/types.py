@@ -228,6 +228,17 @@ class IcpConfig:
             bins (``sweep_search.py``, 3 passes) 0.15 with 24 starts gives AP 0.760 vs 0.768 at 20.6 vs
             10.2 s per bin: brackets and gears gain what candlesticks lose, as more starts also give the
             depth test more wrong poses to prefer.
+        search_self_occlusion: the search's ICP source and depth test use the model samples the camera
+            sees under each pose (:meth:`~slprnet.pipeline.refine.ModelSurface.visible`: facing it and not
+            hidden by the model itself, a ray cast against the mesh), as the refinement's final depth test
+            does; off, only the camera-facing ones (by their normals). Why: for a non-convex part (the
+            bracket's inner faces, the bunny's ears) a facing sample hidden by the part itself reads as
+            missing evidence, so the search ranked the true pose below wrong ones that the final test
+            prefers (``search_misses.py``: 56 of v0.5's 88 misses were poses the final test prefers but
+            the search never reached). First 20 hard bins, v0.6.0, 3 passes (``sweep_search.py``,
+            ``benchmarks/model/reports/sweep_self_occlusion_*``): test_single AP 0.801 vs 0.783 off
+            (bunny 0.953 vs 0.881, bracket 0.621 vs 0.579) at 13.3 vs 10.9 s per bin; test_mixed 0.720 vs
+            0.697 (every class up) at 25.9 vs 23.7 s.
         refine_score_ratio: of those, only the ones whose search score reaches this fraction of the best
             one's are refined (the refinement's generalized ICP is the costliest step of the pipeline; a
             candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``. First
@@ -270,6 +281,7 @@ class IcpConfig:
     search_keep: int = 3
     search_offset_factor: float = 0.0
     search_offset_starts: int = 24
+    search_self_occlusion: bool = True
     refine_score_ratio: float = 0.0
     depth_tolerance_factor: float = 0.02
     violation_weight: float = 2.0
@@ -353,6 +365,10 @@ class PostprocessConfig:
             of the pipeline, so that pays it once per class). First 10 hard test_mixed bins, one pass
             (``benchmarks/model/sweep_search.py``): refined AP 0.440 at 24.8 s per bin, searched 0.392 at
             16.8 s (measured while another benchmark shared the 2 cores).
+        alternative_refine_ratio: with ``"refined"``, only the classes whose search fit explains at least
+            this fraction of the best class's explained area are refined (0 refines every class searched;
+            a class whose search fit is far behind rarely wins after refinement, and each refinement is
+            three generalized-ICP stages per candidate).
         icp: :class:`IcpConfig`.
     """
 
@@ -371,12 +387,17 @@ class PostprocessConfig:
     alternative_class_prob: float = 0.05
     max_alternative_classes: int = 4
     alternative_choice: str = "refined"
+    alternative_refine_ratio: float = 0.0
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
         if self.alternative_choice not in ("searched", "refined"):
             raise ValueError(
                 f"alternative_choice must be 'searched' or 'refined', got {self.alternative_choice!r}"
+            )
+        if not 0.0 <= self.alternative_refine_ratio <= 1.0:
+            raise ValueError(
+                f"alternative_refine_ratio must lie in [0, 1], got {self.alternative_refine_ratio}"
             )
         if self.bandwidth_factor <= 0:
             raise ValueError(f"bandwidth_factor must be positive, got {self.bandwidth_factor}")

@@ -22,6 +22,7 @@ from slprnet.pipeline.estimator import (
     PoseEstimator,
     PostprocessConfig,
 )
+from slprnet.pipeline.refine import refine_pose
 
 N_POINTS, K = 4096, 2048
 
@@ -225,6 +226,35 @@ def test_search_tries_the_classes_the_network_hesitated_between(scene, choice: s
     # A class filter limits the alternatives: asked for bunnies only, no duck appears.
     only = est.estimate(pts, EstimateOptions(classes=("bunny",))).instances
     assert only and all(i.class_name == "bunny" for i in only)
+
+
+def test_alternative_refine_ratio_skips_classes_far_behind(scene, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``alternative_refine_ratio``: an alternative class whose search fit explains far less than the best
+    class's is not refined (the real refinement runs; it is only counted), and the duck still comes back
+    as a duck."""
+    from slprnet.pipeline import hypotheses
+
+    calls: list[int] = []
+
+    def counted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return refine_pose(*args, **kwargs)
+
+    monkeypatch.setattr(hypotheses, "refine_pose", counted)
+    pts = scene[0].points
+    _, truth, _, _ = scene
+    refined = {}
+    for ratio in (0.0, 0.8):
+        calls.clear()
+        est, _ = make(scene, mislabel=(2, 1), alternative_refine_ratio=ratio)
+        found = est.estimate(pts).instances
+        assert sorted(i.class_name for i in found) == ["bunny", "bunny", "duck"], ratio
+        for inst, dt, dr, cls in match(found, truth):
+            assert inst.class_index == cls and dt < 1e-3 and dr < 1.0, (ratio, inst.class_name, dt, dr)
+        refined[ratio] = len(calls)
+    assert refined[0.8] < refined[0.0], refined
+    with pytest.raises(ValueError, match=r"alternative_refine_ratio must lie in \[0, 1\], got 1.5"):
+        PostprocessConfig(alternative_refine_ratio=1.5)
 
 
 def test_passes_merge_votes_in_one_network_call(scene) -> None:

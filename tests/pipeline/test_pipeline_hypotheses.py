@@ -19,7 +19,7 @@ from slprnet.pipeline.hypotheses import (
     search_pose,
     start_rotations,
 )
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
+from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, refine_pose
 from slprnet.pipeline.types import IcpConfig
 
 
@@ -150,6 +150,50 @@ def test_offset_starts_find_a_bracket_from_a_centre_behind_it(catalog) -> None:
         assert result is not None
         errors[factor] = pose_distance(result[0], result[1], R_true, t_true, obj.Lambda, obj.symmetry)
     assert errors[0.15] < 0.1 * obj.diameter_m < errors[0.0], errors
+
+
+def test_visible_judges_every_step_th_sample_like_the_full_mask(catalog) -> None:
+    """``ModelSurface.visible(step=k)`` is the full mask sliced ``[::k]``; looking into the mug, the
+    ray cast hides camera-facing samples of its inside (what ``search_self_occlusion`` relies on)."""
+    mug = SurfaceCache(2000).get(catalog.get("mug"))
+    R = axis_angle_to_matrix(np.array([0.6, 0.0, 0.0]))  # tilted so the camera looks into the cup
+    t = np.array([0.0, 0.02, 0.5])
+    full = mug.visible(R, t)
+    for step in (1, 3, 5):
+        np.testing.assert_array_equal(mug.visible(R, t, step=step), full[::step])
+    facing = camera_facing(mug, R, t)
+    assert np.count_nonzero(full) < 0.95 * np.count_nonzero(facing)
+    with pytest.raises(ValueError, match="step must be a positive integer, got 0"):
+        mug.visible(R, t, step=0)
+
+
+def test_search_self_occlusion_judges_the_samples_the_camera_sees(catalog) -> None:
+    """``search_self_occlusion``: the search's depth test counts the samples the model does not hide from
+    the camera itself (fewer than the camera-facing ones for an L bracket), and still finds the part."""
+    from slprnet.pipeline import hypotheses
+
+    obj = catalog.get("bracket")
+    R_true = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
+    t_true = np.array([0.01, -0.02, 0.6])
+    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
+    scene = SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
+    surface = SurfaceCache(2000).get(obj)
+    R0 = axis_angle_to_matrix(np.array([0.0, 100.0 / 180.0 * np.pi, 0.0])) @ R_true
+    hidden = {}
+    for on in (False, True):
+        config = IcpConfig(search_self_occlusion=on)
+        outcome = hypotheses.search_instance(scene, R0, t_true, surface, obj.diameter_m, obj.symmetry, config)
+        assert outcome is not None and outcome.candidates
+        step = outcome.sample_step
+        hidden[on] = 0
+        for cand in outcome.candidates:
+            facing = np.count_nonzero(camera_facing(surface, cand.R, cand.t)[::step])
+            seen = np.count_nonzero(surface.visible(cand.R, cand.t, step=step))
+            assert cand.support.facing == (seen if on else facing)
+            hidden[on] += facing - seen
+        best = outcome.candidates[0]
+        assert pose_distance(best.R, best.t, R_true, t_true, obj.Lambda, obj.symmetry) < 0.1 * obj.diameter_m
+    assert hidden[True] > 0, hidden
 
 
 def test_refinement_skips_candidates_far_behind(catalog, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -31,27 +31,42 @@ def catalog():
     return load_catalog(include_user=False)
 
 
-@pytest.fixture(scope="module")
-def scenes(model_server, catalog):
+def generate_bins(model_server, catalog, parts: tuple[int, int], seed: int) -> list[dict]:
     """Three bins like the shipped model's test split: hard preset (a pile in the bin, noise on), one class
-    per bin. The easy preset (a few parts spread flat over a wide floor) is outside what the model was
-    trained on: it found none of them."""
+    per bin, ``parts`` (min, max) parts each. The easy preset (a few parts spread flat over a wide floor)
+    is outside what the model was trained on: it found none of them."""
     from slprnet.scenes.generator import SceneGenerator, apply_preset
     from slprnet.scenes.scene_object import SceneObject
 
     info = httpx.get(f"{model_server.url}/v1/models", timeout=10).json()
     objects = [SceneObject.from_spec(catalog.get(c["name"])) for c in info["classes"]]
-    config = apply_preset("hard", objects, {"min_objects": 20, "max_objects": 30, "mode": "single"})
+    config = apply_preset(
+        "hard", objects, {"min_objects": parts[0], "max_objects": parts[1], "mode": "single"}
+    )
     gen = SceneGenerator(objects, config, nthreads=1)
     try:
         out = []
         for i in range(3):
-            s = gen.generate(i, seed=1234)
+            s = gen.generate(i, seed=seed)
             s["class_names"] = [o.name for o in objects]
             out.append(s)
         return out
     finally:
         gen.close()
+
+
+@pytest.fixture(scope="module")
+def scenes(model_server, catalog):
+    """Full bins of 20-30 parts, for the single requests."""
+    return generate_bins(model_server, catalog, (20, 30), seed=1234)
+
+
+@pytest.fixture(scope="module")
+def stream_scenes(model_server, catalog):
+    """Smaller piles of 8-12 parts for the 30-frame stream: the stream's own claims (every frame answered
+    in order, none dropped, each matching its bin) do not need full bins, and 30 of those cost 3.5
+    minutes of the suite; the single requests above cover full bins."""
+    return generate_bins(model_server, catalog, (8, 12), seed=4321)
 
 
 def full_cloud(scene) -> np.ndarray:
@@ -103,11 +118,15 @@ def test_http_every_encoding_matches_ground_truth(model_server, scenes, catalog)
         "pcd": (pcd_bytes(pts), "application/x-pcd"),
         "json": (b'{"points": ' + str(pts.astype(np.float64).tolist()).encode() + b"}", "application/json"),
     }
+    # The bin's part as the class filter, as a cell that knows its bin sends it: five full searches as
+    # every class the network hesitated between would cost a minute more, and the depth-image and gRPC
+    # unary tests below run without a filter.
+    part = scene["class_names"][int(scene["inst_class"][0]) - 1]
     found = {}
     recalls = {}
     with httpx.Client(base_url=model_server.url, timeout=120) as c:
         for name, (body, ctype) in bodies.items():
-            r = c.post("/v1/poses", content=body, headers={"content-type": ctype})
+            r = c.post("/v1/poses", content=body, headers={"content-type": ctype}, params={"classes": part})
             assert r.status_code == 200, (name, r.text)
             dets = r.json()["detections"]
             recalls[name] = recall(dets, scene, catalog)
@@ -190,7 +209,8 @@ def test_grpc_unary_matches_http_and_ground_truth(model_server, scenes, catalog)
     require(unary_recall >= MIN_RECALL, f"gRPC unary recall {unary_recall:.2f}")
 
 
-def test_grpc_stream_of_30_frames_matches_ground_truth(model_server, scenes, catalog) -> None:
+def test_grpc_stream_of_30_frames_matches_ground_truth(model_server, stream_scenes, catalog) -> None:
+    scenes = stream_scenes
     frames = []
     for i in range(30):
         s = scenes[i % 3]
