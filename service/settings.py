@@ -71,6 +71,8 @@ class Settings(BaseSettings):
         pose_alternative_class_prob: also search an instance as each other class this probable near it
             (1 turns it off: faster, and right for single-class bins; requests naming their classes get
             the same effect).
+        pose_alternative_refine_ratio: refine an alternative class only if its search fit explains at
+            least this fraction of the best class's (0 refines every class searched: slower).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
             model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
@@ -102,6 +104,9 @@ class Settings(BaseSettings):
     pose_workers: int = Field(default_factory=available_cpus, ge=1)
     pose_alternative_class_prob: float = Field(
         default=PostprocessConfig().alternative_class_prob, ge=0.0, le=1.0
+    )
+    pose_alternative_refine_ratio: float = Field(
+        default=PostprocessConfig().alternative_refine_ratio, ge=0.0, le=1.0
     )
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
     default_roi: str = "model"

@@ -157,6 +157,7 @@ class InferenceEngine:
             config = PostprocessConfig(
                 passes=settings.pose_passes,
                 alternative_class_prob=settings.pose_alternative_class_prob,
+                alternative_refine_ratio=settings.pose_alternative_refine_ratio,
                 icp=IcpConfig(search_starts=settings.pose_search_starts),
             )
             estimator = PoseEstimator(

@@ -135,6 +135,8 @@ class _Clients:
         self.png = png
         self.httpx = httpx
         self.local = threading.local()
+        # The server's own per-stage timings of each answered HTTP request (list.append is atomic).
+        self.stages: list[dict[str, float]] = []
         options = [("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)]
         self.channel = grpc.insecure_channel(args.grpc, options=options)
         self.stub = pb_grpc.PoseEstimationStub(self.channel)
@@ -160,7 +162,10 @@ class _Clients:
                 f"{self.http_url}/v1/poses/depth", content=self.png, headers=self.headers, params=self.params
             )
             ok = r.status_code == 200
-            n = len(r.json()["detections"]) if ok else 0
+            body = r.json() if ok else {}
+            n = len(body.get("detections", []))
+            if ok and isinstance(body.get("timing_ms"), dict):
+                self.stages.append(body["timing_ms"])
         except self.httpx.HTTPError:
             ok, n = False, 0
         return ok, (time.perf_counter() - start) * 1000.0, n
@@ -289,7 +294,17 @@ def _bench(args: argparse.Namespace) -> int:
                 "icp": not args.no_icp,
             },
         }
-        results["http_latency_ms"] = _latency(clients.http, args.requests, args.warmup, "HTTP latency")
+        for _ in range(args.warmup):
+            clients.http()
+        clients.stages.clear()
+        results["http_latency_ms"] = _latency(clients.http, args.requests, 0, "HTTP latency")
+        # Where the time goes inside the server (median per stage over the timed single-client requests):
+        # the end-to-end figures alone cannot tell transport from the pose pipeline.
+        timed = list(clients.stages)
+        results["http_latency_ms"]["server_stages_ms"] = {
+            stage: float(np.median([t[stage] for t in timed if stage in t]))
+            for stage in (timed[0] if timed else {})
+        }
         results["grpc_latency_ms"] = _latency(clients.grpc_unary, args.requests, args.warmup, "gRPC latency")
         one = _throughput(clients.http, 1, args.requests)
         many = _throughput(clients.http, args.concurrency, max(1, args.requests // 2))
@@ -311,6 +326,9 @@ def _bench(args: argparse.Namespace) -> int:
             f"{name} latency: p50 {lat['p50']:.1f} ms, p95 {lat['p95']:.1f} ms, max {lat['max']:.1f} ms "
             f"({lat['requests']} requests, {lat['errors']} errors, {lat['detections']} detections)"
         )
+    if h.get("server_stages_ms"):
+        split = ", ".join(f"{stage} {ms:.0f}" for stage, ms in h["server_stages_ms"].items())
+        print(f"server stages (HTTP, median ms): {split}")
     errors = t["one_client"]["errors"] + t["concurrent"]["errors"]
     speedup = "one client failed: no speedup" if t["speedup"] is None else f"x{t['speedup']:.2f}"
     print(

@@ -368,7 +368,11 @@ class PostprocessConfig:
         alternative_refine_ratio: with ``"refined"``, only the classes whose search fit explains at least
             this fraction of the best class's explained area are refined (0 refines every class searched;
             a class whose search fit is far behind rarely wins after refinement, and each refinement is
-            three generalized-ICP stages per candidate).
+            three generalized-ICP stages per candidate). First 20 hard test_mixed bins, v0.6.1 weights,
+            3 passes (``sweep_search.py``, ``benchmarks/model/reports/
+            sweep_alternative_refine_ratio_test_mixed_20.json``): AP 0.738 at 0.5, 0.718 at 0.8, against
+            0.720 at 0 (the recipe's eval run), at 15.9 / 14.3 / 18.5 s per bin (mean; not one run);
+            test_single 0.797 at 0.5 vs 0.801 at 0 (bunny 0.934 vs 0.953), 7.0 vs 9.4 s median per bin.
         icp: :class:`IcpConfig`.
     """
 
@@ -387,7 +391,7 @@ class PostprocessConfig:
     alternative_class_prob: float = 0.05
     max_alternative_classes: int = 4
     alternative_choice: str = "refined"
-    alternative_refine_ratio: float = 0.0
+    alternative_refine_ratio: float = 0.5
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:

@@ -202,7 +202,7 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
         "search_iterations": 100,
         "search_self_occlusion": True,
         "alternative_class_prob": 0.05,
-        "alternative_refine_ratio": 0.0,
+        "alternative_refine_ratio": 0.5,
         "passes": 1,
         "known_classes": False,
         "sampler": "learned",

@@ -19,8 +19,25 @@ from slprnet.pipeline.hypotheses import (
     search_pose,
     start_rotations,
 )
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, refine_pose
+from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, camera_facing, refine_pose
 from slprnet.pipeline.types import IcpConfig
+
+# The pose of the part in the single-part views below.
+R_TRUE = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
+T_TRUE = np.array([0.01, -0.02, 0.6])
+
+
+def alone_on_a_floor(obj, R_true: np.ndarray, t_true: np.ndarray) -> SceneCloud:
+    """The ray-cast view of one part at ``(R_true, t_true)`` lying 1 mm above a floor."""
+    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
+    return SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
+
+
+def turned_away(obj, turn_deg: float) -> tuple[SceneCloud, ModelSurface, np.ndarray]:
+    """The part at ``(R_TRUE, T_TRUE)`` on a floor, its model samples, and a start rotation turned
+    ``turn_deg`` about the camera's y axis from the truth (outside ICP's basin for large turns)."""
+    R0 = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]) * np.deg2rad(turn_deg)) @ R_TRUE
+    return alone_on_a_floor(obj, R_TRUE, T_TRUE), SurfaceCache(2000).get(obj), R0
 
 
 def test_fibonacci_directions_are_unit_and_spread() -> None:
@@ -111,13 +128,8 @@ def test_search_recovers_a_pose_icp_alone_cannot(catalog, name: str, turn_deg: f
     """From the right centre but a rotation far outside ICP's basin, the search finds the part again
     (Siléane criterion: pose distance below 0.1 diameter), and plain refinement does not."""
     obj = catalog.get(name)
-    R_true = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
-    t_true = np.array([0.01, -0.02, 0.6])
-    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
-    frame = render([(obj, R_true, t_true)], floor_z=far + 0.001)
-    scene = SceneCloud(frame.points)
-    surface = SurfaceCache(2000).get(obj)
-    R0 = axis_angle_to_matrix(np.array([0.0, 1.0, 0.0]) * np.deg2rad(turn_deg)) @ R_true
+    R_true, t_true = R_TRUE, T_TRUE
+    scene, surface, R0 = turned_away(obj, turn_deg)
     t0 = t_true + np.array([0.004, -0.003, 0.006])
     config = IcpConfig()
     result = search_and_refine(scene, R0, t0, surface, obj.diameter_m, obj.symmetry, config)
@@ -138,8 +150,7 @@ def test_offset_starts_find_a_bracket_from_a_centre_behind_it(catalog) -> None:
     obj = catalog.get("bracket")
     R_true = axis_angle_to_matrix(np.random.default_rng(0).normal(size=3))
     t_true = np.array([0.01, -0.02, 0.6])
-    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
-    scene = SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
+    scene = alone_on_a_floor(obj, R_true, t_true)
     surface = SurfaceCache(2000).get(obj)
     R0 = axis_angle_to_matrix(np.array([np.pi, 0.0, 0.0])) @ R_true
     t0 = t_true + np.array([0.0, 0.0, 0.25 * obj.diameter_m])
@@ -173,12 +184,8 @@ def test_search_self_occlusion_judges_the_samples_the_camera_sees(catalog) -> No
     from slprnet.pipeline import hypotheses
 
     obj = catalog.get("bracket")
-    R_true = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
-    t_true = np.array([0.01, -0.02, 0.6])
-    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
-    scene = SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
-    surface = SurfaceCache(2000).get(obj)
-    R0 = axis_angle_to_matrix(np.array([0.0, 100.0 / 180.0 * np.pi, 0.0])) @ R_true
+    R_true, t_true = R_TRUE, T_TRUE
+    scene, surface, R0 = turned_away(obj, 100.0)
     hidden = {}
     for on in (False, True):
         config = IcpConfig(search_self_occlusion=on)
@@ -202,12 +209,8 @@ def test_refinement_skips_candidates_far_behind(catalog, monkeypatch: pytest.Mon
     from slprnet.pipeline import hypotheses
 
     obj = catalog.get("bunny")
-    R_true = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))
-    t_true = np.array([0.01, -0.02, 0.6])
-    far = (np.asarray(obj.load_mesh().vertices) @ R_true.T + t_true)[:, 2].max()
-    scene = SceneCloud(render([(obj, R_true, t_true)], floor_z=far + 0.001).points)
-    surface = SurfaceCache(2000).get(obj)
-    R0 = axis_angle_to_matrix(np.array([0.0, 150.0 / 180.0 * np.pi, 0.0])) @ R_true
+    R_true, t_true = R_TRUE, T_TRUE
+    scene, surface, R0 = turned_away(obj, 150.0)
     calls: list[int] = []
 
     def counted(*args, **kwargs):  # type: ignore[no-untyped-def]

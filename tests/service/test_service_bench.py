@@ -1,0 +1,74 @@
+"""``slprnet bench`` against a real ``slprnet serve`` on loopback (the rule-based stand-in model): every
+figure the benchmark reports is there, no request failed, and the server's own stage split comes back.
+Bad arguments and an unreachable server are clear errors with a non-zero exit."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from service_testlib import REPO, build_transport_model, start_server
+
+STAGES = {"decode", "queue", "preprocess", "inference", "postprocess", "icp", "total"}
+
+
+def bench(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "slprnet.cli.main", "bench", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
+
+
+def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path: Path) -> None:
+    model = build_transport_model(tmp_path / "transport.onnx", class_name="brick")
+    server = start_server(model, tmp_path / "serve.log", pose_search_starts=0)
+    try:
+        proc = bench(
+            "--http",
+            server.url,
+            "--grpc",
+            server.grpc_target,
+            "--objects",
+            "3",
+            "--requests",
+            "2",
+            "--warmup",
+            "1",
+            "--stream-fps",
+            "4",
+            "--stream-seconds",
+            "1",
+            "--json",
+        )
+    finally:
+        server.stop()
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    assert report["frame"]["parts"] == 3 and report["frame"]["icp"] is True
+    for key in ("http_latency_ms", "grpc_latency_ms"):
+        lat = report[key]
+        assert lat["requests"] == 2 and lat["errors"] == 0, (key, lat)
+        assert 0 < lat["p50"] <= lat["p95"] <= lat["max"], (key, lat)
+    stages = report["http_latency_ms"]["server_stages_ms"]
+    assert set(stages) == STAGES, stages
+    assert all(v >= 0 for v in stages.values()) and stages["inference"] > 0
+    # The server's total is part of what the client waited for.
+    assert stages["total"] <= report["http_latency_ms"]["max"]
+    t = report["throughput"]
+    assert t["one_client"]["errors"] == t["concurrent"]["errors"] == 0 and t["speedup"] > 0
+    assert report["stream"]["frames"] == 4 and report["stream"]["errors"] == 0
+    assert report["stream"]["answered"] >= 1
+
+
+def test_bench_refuses_bad_arguments_and_an_unreachable_server() -> None:
+    proc = bench("--requests", "0")
+    assert proc.returncode != 0 and "must be positive" in proc.stderr, proc.stderr
+    proc = bench("--http", "http://127.0.0.1:9", "--requests", "1")
+    assert proc.returncode != 0, proc.stdout
+    assert "cannot reach the service at http://127.0.0.1:9" in proc.stderr, proc.stderr
+    assert proc.stdout == ""
