@@ -47,8 +47,8 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
-from slprnet.geometry.rotations import geodesic_angle, super_fibonacci_rotations
-from slprnet.geometry.symmetry import Symmetry
+from slprnet.geometry.rotations import super_fibonacci_rotations
+from slprnet.geometry.symmetry import Symmetry, rotation_error_deg
 from slprnet.geometry.transforms import make_transform
 from slprnet.pipeline.types import IcpConfig, Refinement
 
@@ -250,17 +250,6 @@ def camera_facing(surface: ModelSurface, R: np.ndarray, t: np.ndarray, cos_min: 
     return facing_mask(surface.points, surface.normals, R, t, cos_min)
 
 
-def rotation_change(R0: np.ndarray, R1: np.ndarray, symmetry: Symmetry) -> float:
-    """Angle (radians) between two rotations of a symmetric object: the smallest over the group; for
-    revolution objects the angle between the two symmetry axes (their rotation about it is undefined)."""
-    if symmetry.kind == "revolution":
-        cos = float((R0 @ symmetry.axis) @ (R1 @ symmetry.axis))
-        if symmetry.flip:
-            cos = abs(cos)
-        return float(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return float(np.min(geodesic_angle(R0 @ symmetry.group, R1)))
-
-
 def point_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     """An Open3D cloud of (P, 3) points."""
     pcd = o3d.geometry.PointCloud()
@@ -378,12 +367,12 @@ def refine_pose(
     if ok:
         fitness, rmse = evaluate(T)
         moved = float(np.linalg.norm(T[:3, 3] - t0))
-        turned = rotation_change(R0, T[:3, :3], symmetry)
+        turned = rotation_error_deg(T[:3, :3], R0, symmetry)
         ok = (
             bool(np.all(np.isfinite(T)))
             and fitness >= config.min_fitness
             and moved <= config.max_translation_factor * diameter_m
-            and turned <= np.deg2rad(config.max_rotation_deg)
+            and turned <= config.max_rotation_deg
         )
     if not ok:
         fitness, rmse = evaluate(T0)

@@ -12,8 +12,8 @@ import pytest
 from conftest import render
 
 from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
-from slprnet.geometry.symmetry import Symmetry
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, refine_pose, rotation_change
+from slprnet.geometry.symmetry import Symmetry, rotation_error_deg
+from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, refine_pose
 from slprnet.pipeline.types import IcpConfig
 
 
@@ -69,7 +69,7 @@ def test_whole_surface_is_biased_camera_facing_is_not(catalog, name: str) -> Non
             R, t, _ = refine_pose(
                 scene, R0, t0, surface, obj.diameter_m, obj.symmetry, IcpConfig(), visible_only=only_visible
             )
-            out.append((np.linalg.norm(t - t_true), np.rad2deg(rotation_change(R_true, R, obj.symmetry))))
+            out.append((np.linalg.norm(t - t_true), rotation_error_deg(R, R_true, obj.symmetry)))
     v, w = np.array(visible), np.array(whole)
     assert np.all(v[:, 0] < 1e-3) and np.all(v[:, 1] < 1.0), v
     # Matching the whole surface leaves millimetres / degrees of error (or is rejected and keeps the
