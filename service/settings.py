@@ -73,6 +73,9 @@ class Settings(BaseSettings):
             the same effect).
         pose_alternative_refine_ratio: refine an alternative class only if its search fit explains at
             least this fraction of the best class's (0 refines every class searched: slower).
+        pose_alternative_skip_fraction: do not search an instance's alternative classes when the search
+            as its network class confirms at least this share of the fit's visible side (0: always search
+            them; 0.8 saved 7 % of the time of a mixed bin at the same AP, ``benchmarks/model/README.md``).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
             model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
@@ -107,6 +110,9 @@ class Settings(BaseSettings):
     )
     pose_alternative_refine_ratio: float = Field(
         default=PostprocessConfig().alternative_refine_ratio, ge=0.0, le=1.0
+    )
+    pose_alternative_skip_fraction: float = Field(
+        default=PostprocessConfig().alternative_skip_fraction, ge=0.0, le=1.0
     )
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
     default_roi: str = "model"

@@ -36,7 +36,7 @@ RUN=${RUN:-runs/shipped-v5}
 CONFIG=${CONFIG:-configs/shipped-v5.json}
 CYCLE_RUN=${CYCLE_RUN:-runs/shipped-v6}
 CYCLE_CONFIG=${CYCLE_CONFIG:-configs/shipped-v6.json}
-VERSION=${VERSION:-0.6.1}
+VERSION=${VERSION:-0.6.2}
 STEPS=${STEPS:-"data pose join frozen export eval"}
 ART=model_export/artifacts
 # Parity tolerance of the continuous outputs (relative to their largest value). The rotation output is
@@ -90,14 +90,16 @@ if has export; then
 fi
 
 if has eval; then
+  # Every bin of each split (50 single-class, 30 mixed) unless LIMIT says fewer; up to v0.6.1 the figures
+  # were of the first 20 bins (LIMIT=20 reproduces them).
   for split in test_single test_mixed; do
     "$SLPRNET" eval --model "$ART/slprnet.onnx" --data "data/$split" --out "$REPORTS/slprnet_$split" \
-      --threads 2 --limit "${LIMIT:-20}"
+      --threads 2 --limit "${LIMIT:-50}"
   done
   # With each bin's part class as the request's class filter (a cell that knows its bin): the Siléane
   # one-object setting, and what passing `classes` buys an integrator.
   "$SLPRNET" eval --model "$ART/slprnet.onnx" --data data/test_single --out "$REPORTS/slprnet_test_single_known" \
-    --threads 2 --limit "${LIMIT:-20}" --known-classes
+    --threads 2 --limit "${LIMIT:-50}" --known-classes
   # The card carries the metrics of the single-class hard split (Siléane style, one object per bin).
   "$SLPRNET" export --checkpoint "$RUN/checkpoints/last.pt" --out "$ART/slprnet.onnx" --version "$VERSION" \
     --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL" \

@@ -7,13 +7,15 @@
 #
 #   bash benchmarks/service/bench_profiles.sh [OUT_PREFIX]   # writes OUT_PREFIX_{default,fast}.json
 #
-# REQUESTS (default 2; a default-profile request takes ~25 s here) and STREAM_SECONDS (15) size the runs.
+# REQUESTS (default 2; a default-profile request takes ~25 s here) and STREAM_SECONDS (15) size the runs;
+# PROFILES ("default fast") picks profiles. The server inherits the environment, e.g. OMP_NUM_THREADS.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SLPRNET=${SLPRNET:-.venv/bin/slprnet}
 PREFIX=${1:-benchmarks/service/bench}
 REQUESTS=${REQUESTS:-2}
 STREAM_SECONDS=${STREAM_SECONDS:-15}
+PROFILES=${PROFILES:-"default fast"}
 HTTP_PORT=${HTTP_PORT:-18000}
 GRPC_PORT=${GRPC_PORT:-15051}
 
@@ -47,5 +49,13 @@ bench_profile() {
   echo "wrote ${PREFIX}_$name.json"
 }
 
-bench_profile default
-bench_profile fast SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1
+for profile in $PROFILES; do
+  case $profile in
+    default) bench_profile default ;;
+    fast) bench_profile fast SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1 ;;
+    *)
+      echo "unknown profile $profile (default, fast)" >&2
+      exit 2
+      ;;
+  esac
+done

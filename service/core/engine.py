@@ -158,6 +158,7 @@ class InferenceEngine:
                 passes=settings.pose_passes,
                 alternative_class_prob=settings.pose_alternative_class_prob,
                 alternative_refine_ratio=settings.pose_alternative_refine_ratio,
+                alternative_skip_fraction=settings.pose_alternative_skip_fraction,
                 icp=IcpConfig(search_starts=settings.pose_search_starts),
             )
             estimator = PoseEstimator(

@@ -114,8 +114,11 @@ class SlprnetDetector:
             "search_keep": icp.search_keep,
             "search_iterations": icp.search_iterations,
             "search_self_occlusion": icp.search_self_occlusion,
+            "convergence_tolerance": icp.convergence_tolerance,
+            "source_normals": icp.source_normals,
             "alternative_class_prob": self.estimator.config.alternative_class_prob,
             "alternative_refine_ratio": self.estimator.config.alternative_refine_ratio,
+            "alternative_skip_fraction": self.estimator.config.alternative_skip_fraction,
             "passes": self.estimator.config.passes,
             "known_classes": self.known_classes,
             # An ONNX model has the learned sampler fused in.

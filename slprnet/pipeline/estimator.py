@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from slprnet.pipeline.hypotheses import refine_search, search_instance
+from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
@@ -384,6 +384,25 @@ class PoseEstimator:
 
         return self.workers.map(refine_one, instances)
 
+    def _settles_class(self, outcome: SearchOutcome, surface: ModelSurface) -> bool:
+        """Whether the search's best fit confirms enough of its visible side that the instance's other
+        classes need no search (:attr:`PostprocessConfig.alternative_skip_fraction`)."""
+        gate = self.config.alternative_skip_fraction
+        if gate <= 0:
+            return False
+        # The search judged every sample_step-th model sample: the typical visible side scales with it.
+        min_facing = self._min_facing(surface) / outcome.sample_step
+        support = outcome.candidates[0].support
+        return support.confirmed_fraction(self.config.icp.violation_weight, min_facing) >= gate
+
+    def _min_facing(self, surface: ModelSurface) -> float:
+        """The fewest visible samples an instance score is taken over (``IcpConfig.score_view_fraction``
+        of the object's typical visible side)."""
+        icp = self.config.icp
+        if icp.score_view_fraction <= 0:
+            return 0.0
+        return icp.score_view_fraction * surface.typical_visible(icp.facing_cos)
+
     def _search(
         self,
         instances: list[Instance],
@@ -404,18 +423,13 @@ class PoseEstimator:
         def as_class(inst: Instance, index: int, surface: ModelSurface, result: tuple[Any, ...]) -> Instance:
             spec = self.classes[index - 1]
             R, t, refinement, support = result
-            min_facing = (
-                icp.score_view_fraction * surface.typical_visible(icp.facing_cos)
-                if icp.score_view_fraction > 0
-                else 0.0
-            )
             return inst.replace(
                 class_name=spec.name,
                 class_index=spec.index,
                 R=R,
                 t=t,
                 refinement=refinement,
-                score=support.confirmed_fraction(icp.violation_weight, min_facing),
+                score=support.confirmed_fraction(icp.violation_weight, self._min_facing(surface)),
             )
 
         def search_one(job: tuple[Instance, tuple[int, ...]]) -> Instance | None:
@@ -428,6 +442,8 @@ class PoseEstimator:
                 if outcome is not None and outcome.candidates:
                     # (None: fewer scene points near it than ICP needs, no part can be there.)
                     searched.append((index, spec, surface, outcome))
+                    if index == inst.class_index and others and self._settles_class(outcome, surface):
+                        break  # the network's class explains the part: its alternatives are not searched
             if not searched:
                 return None
             areas = [s[3].explained_area(s[2], icp.violation_weight) for s in searched]

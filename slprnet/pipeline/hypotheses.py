@@ -245,8 +245,9 @@ def _icp_round(
     tolerance_m: float,
     violation_weight: float,
     seen: VisibleSamples | None = None,
+    convergence: float = 1e-6,
 ) -> list[SearchResult]:
-    criteria = _REG.ICPConvergenceCriteria(max_iteration=int(iterations))
+    criteria = _REG.ICPConvergenceCriteria(convergence, convergence, int(iterations))
     estimation = _REG.TransformationEstimationPointToPoint()
     if seen is None:
 
@@ -292,6 +293,7 @@ def search_pose(
     violation_weight: float,
     start_centres: np.ndarray | None = None,
     seen: VisibleSamples | None = None,
+    convergence: float = 1e-6,
 ) -> list[SearchResult]:
     """Rounds of point-to-point ICP from every start rotation at centre ``t0`` (or at its own centre, see
     ``start_centres``), best results surviving.
@@ -317,6 +319,8 @@ def search_pose(
             neighbourhood poses must stay in is still ``t0``'s.
         seen: which of ``model_points`` the camera sees under a pose, for ICP's source and the depth
             test (default: the camera-facing ones, by their normals).
+        convergence: ICP stops early once an iteration changes its fitness by less than this and its
+            inlier RMSE by less than this many metres (Open3D's ``relative_fitness`` / ``relative_rmse``).
 
     Returns:
         Up to ``survivors[-1]`` results, best first; poses that left the neighbourhood of ``t0`` (half a
@@ -352,6 +356,7 @@ def search_pose(
             tolerance_m,
             violation_weight,
             seen,
+            convergence,
         )[: max(int(keep), 0)]
         poses = [(r.R, r.t) for r in results]
     return results
@@ -444,6 +449,7 @@ def search_instance(
         config.violation_weight,
         start_centres=centres,
         seen=seen,
+        convergence=config.search_convergence_tolerance,
     )
     return SearchOutcome(candidates, rays, tolerance, step)
 

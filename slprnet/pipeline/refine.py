@@ -250,10 +250,16 @@ def camera_facing(surface: ModelSurface, R: np.ndarray, t: np.ndarray, cos_min: 
     return facing_mask(surface.points, surface.normals, R, t, cos_min)
 
 
-def point_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    """An Open3D cloud of (P, 3) points."""
+def point_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    """An Open3D cloud of (P, 3) points, with (P, 3) unit normals if given."""
     pcd = o3d.geometry.PointCloud()
     pcd.points = o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+    if normals is not None:
+        if np.shape(normals) != np.shape(points):
+            raise ValueError(
+                f"normals must have the shape of points {np.shape(points)}, got {np.shape(normals)}"
+            )
+        pcd.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals, dtype=np.float64))
     return pcd
 
 
@@ -274,10 +280,14 @@ def scene_target(
     return target
 
 
-def _source(surface: ModelSurface, T: np.ndarray, visible_only: bool, cos_min: float) -> np.ndarray:
-    if not visible_only:
-        return surface.points
-    return surface.points[surface.visible(T[:3, :3], T[:3, 3], cos_min)]
+def _source(
+    surface: ModelSurface, T: np.ndarray, visible_only: bool, cos_min: float, with_normals: bool = False
+) -> o3d.geometry.PointCloud:
+    """The model samples ICP matches under pose ``T`` (4, 4), as an object-frame cloud."""
+    keep = surface.visible(T[:3, :3], T[:3, 3], cos_min) if visible_only else slice(None)
+    # Generalized ICP builds each point's covariance from its normal when the cloud has one; otherwise it
+    # estimates the normals from 20 neighbours first (see IcpConfig.source_normals for which is better).
+    return point_cloud(surface.points[keep], surface.normals[keep] if with_normals else None)
 
 
 def _stage(
@@ -288,7 +298,9 @@ def _stage(
     config: IcpConfig,
 ) -> np.ndarray:
     """One ICP stage from ``T``; returns the new (4, 4) pose."""
-    criteria = _REG.ICPConvergenceCriteria(max_iteration=config.max_iterations)
+    criteria = _REG.ICPConvergenceCriteria(
+        config.convergence_tolerance, config.convergence_tolerance, config.max_iterations
+    )
     if config.method == "generalized":
         result = _REG.registration_generalized_icp(
             source, target, distance, T, _REG.TransformationEstimationForGeneralizedICP(), criteria
@@ -349,19 +361,17 @@ def refine_pose(
     T = T0
     ok = True
     for factor in config.distance_factors:
-        source_pts = _source(surface, T, visible_only, config.facing_cos)
-        if len(source_pts) < _MIN_SOURCE_POINTS:
+        source = _source(surface, T, visible_only, config.facing_cos, config.source_normals)
+        if len(source.points) < _MIN_SOURCE_POINTS:
             ok = False
             break
-        T = _stage(
-            point_cloud(source_pts), target, max(factor * diameter_m, config.min_distance_m), T, config
-        )
+        T = _stage(source, target, max(factor * diameter_m, config.min_distance_m), T, config)
 
     def evaluate(pose: np.ndarray) -> tuple[float, float | None]:
-        pts = _source(surface, pose, visible_only, config.facing_cos)
-        if len(pts) == 0:
+        source = _source(surface, pose, visible_only, config.facing_cos)
+        if len(source.points) == 0:
             return 0.0, None
-        ev = _REG.evaluate_registration(point_cloud(pts), target, final_dist, pose)
+        ev = _REG.evaluate_registration(source, target, final_dist, pose)
         return float(ev.fitness), (float(ev.inlier_rmse) if ev.fitness > 0 else None)
 
     if ok:

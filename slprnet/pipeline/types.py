@@ -190,6 +190,20 @@ class IcpConfig:
             2 / 1 / 0.5 cm for a 10 cm part, which gave 0.5 mm / 1.5° in 28 ms (ENVIRONMENT.md).
         min_distance_m: floor of those distances, about the depth noise of a bin-picking sensor.
         max_iterations: ICP iterations per stage.
+        convergence_tolerance: a stage stops early once an iteration changes its fitness by less than
+            this and its inlier RMSE by less than this many metres (Open3D's ``relative_fitness`` and
+            ``relative_rmse``, absolute differences despite their names; 1e-6 is Open3D's default). Below
+            one inlier's share of the fitness (1 / the visible samples, ~1e-3), it means: no inlier gained
+            or lost, and the RMSE moved by less than the tolerance. 1e-5 (10 µm) stops the stages that only
+            creep: first 20 hard bins, 3 passes (``benchmarks/model/sweep_search.py``,
+            ``reports/sweep_convergence_*``): test_single AP 0.811 against 0.797 at Open3D's 1e-6, 6.8 vs
+            7.5 s per bin; test_mixed 0.738 for both, 12.0 vs 14.5 s; 1e-4 gives 0.801 / 0.739 at 6.6 /
+            11.4 s.
+        source_normals: give generalized ICP the model samples' own (mesh) normals; off, Open3D estimates
+            each sample's normal from its 20 nearest samples, every stage. Why off: first 20 hard
+            test_single bins, 3 passes (``sweep_search.py``, ``reports/sweep_source_normals_*``), AP 0.799
+            with against 0.811 without, at the same 6.5 s per bin; only the network-pose path (no search,
+            one pass) gains time: 0.82 vs 0.91 s per test_mixed bin (``reports/sweep_fast_profile_*``).
         crop_radius_factor: scene points within this radius of the instance centre are matched; 0.6 covers
             the whole object (radius 0.5) plus the network's translation error.
         target_voxel_factor: voxel size used to thin dense crops (full-resolution depth), 0 to disable;
@@ -211,6 +225,11 @@ class IcpConfig:
             stops a converged ICP early, so the cap only spends time on poses still moving: 100 lifts the
             v0.2 model's AP from 0.557 (15) to 0.632 at about the same time per bin, 200 changes nothing
             (first 10 test_single bins, one pass; ``benchmarks/model/sweep_search.py``).
+        search_convergence_tolerance: the same early stop for the search's point-to-point ICP. Why it
+            stays at Open3D's 1e-6: point-to-point ICP creeps, and stopping it sooner leaves poses short of
+            their basin; first 20 hard test_single bins, 3 passes (``sweep_search.py``,
+            ``reports/sweep_search_convergence_test_single_20.txt``): 1e-4 gives AP
+            0.770 and 1e-3 0.659 against 0.797, for 18-21 % less time per bin.
         search_survivors: poses that go on to the next round after each round but the last (one entry
             fewer than ``search_distance_factors``; the last round keeps ``search_keep``).
         search_crop_factor: scene points within this radius of the network's centre are searched (0.8:
@@ -262,6 +281,8 @@ class IcpConfig:
     distance_factors: tuple[float, ...] = (0.2, 0.1, 0.05)
     min_distance_m: float = 0.002
     max_iterations: int = 30
+    convergence_tolerance: float = 1e-5
+    source_normals: bool = False
     crop_radius_factor: float = 0.6
     target_voxel_factor: float = 0.01
     normal_radius_factor: float = 0.1
@@ -276,6 +297,7 @@ class IcpConfig:
     search_distance_factors: tuple[float, ...] = (0.25, 0.1)
     search_survivors: tuple[int, ...] = (12,)
     search_iterations: int = 100
+    search_convergence_tolerance: float = 1e-6
     search_crop_factor: float = 0.8
     search_voxel_factor: float = 0.02
     search_keep: int = 3
@@ -298,6 +320,11 @@ class IcpConfig:
             raise ValueError(f"model_points must be >= 10, got {self.model_points}")
         if self.search_starts < 0:
             raise ValueError(f"search_starts must be >= 0, got {self.search_starts}")
+        if not (0.0 <= self.convergence_tolerance < 1.0 and 0.0 <= self.search_convergence_tolerance < 1.0):
+            raise ValueError(
+                f"convergence_tolerance and search_convergence_tolerance must lie in [0, 1), got "
+                f"{self.convergence_tolerance} and {self.search_convergence_tolerance}"
+            )
         if not 10 <= self.search_samples <= self.model_points:
             raise ValueError(
                 f"search_samples must be in [10, model_points={self.model_points}], got {self.search_samples}"
@@ -357,6 +384,13 @@ class PostprocessConfig:
             0.473 at 0.05 (5.6 -> 15.8 s per bin); test_single 0.690 off, 0.668 at 0.05 (5.3 -> 11.6 s):
             single-class bins lose a little and pay twice the time, so a cell that knows its bin's part
             should pass it as the class filter.
+        alternative_skip_fraction: an instance's alternative classes are not searched when the search
+            as its network class already confirms at least this share of the visible side of its best fit
+            (the instance score's measure, over the search's samples); 0 searches them always. Why off:
+            first 20 hard test_mixed bins, 3 passes (``sweep_search.py``,
+            ``reports/sweep_alternative_skip_*``): 0.9 and 0.8 keep AP 0.738 at 12.0 / 11.9 s per bin
+            against 12.9 (-7 %), 0.6 gives 0.735 at 10.9 s, 0.4 0.724 at 10.3 s; a saving too small to
+            change the shipped figures for, kept for integrators (``SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION``).
         max_alternative_classes: at most this many alternatives per instance, most probable first
             (mixed, same bins: 1 -> AP 0.362 at 11.4 s per bin, 2 -> 0.405 at 13.9 s, 4 -> 0.473 at 15.8 s).
         alternative_choice: ``"searched"``: the class is chosen by the area the multi-start search's
@@ -392,12 +426,17 @@ class PostprocessConfig:
     max_alternative_classes: int = 4
     alternative_choice: str = "refined"
     alternative_refine_ratio: float = 0.5
+    alternative_skip_fraction: float = 0.0
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
         if self.alternative_choice not in ("searched", "refined"):
             raise ValueError(
                 f"alternative_choice must be 'searched' or 'refined', got {self.alternative_choice!r}"
+            )
+        if not 0.0 <= self.alternative_skip_fraction <= 1.0:
+            raise ValueError(
+                f"alternative_skip_fraction must lie in [0, 1], got {self.alternative_skip_fraction}"
             )
         if not 0.0 <= self.alternative_refine_ratio <= 1.0:
             raise ValueError(

@@ -32,8 +32,11 @@ class OracleRunner:
     ``rotation_off_deg`` every rotation is turned that far about the camera's x axis, like a network that
     places parts well but has not learned their rotations."""
 
-    def __init__(self, points, labels, truth, num_classes, seed=0, rotation_off_deg=0.0, mislabel=None):
+    def __init__(
+        self, points, labels, truth, num_classes, seed=0, rotation_off_deg=0.0, mislabel=None, hesitate=None
+    ):
         self.mislabel = mislabel  # (true class, class it is mostly called), like a confused network
+        self.hesitate = hesitate  # (true class, runner-up class): right, but not sure
         self.turn = axis_angle_to_matrix(np.array([np.deg2rad(rotation_off_deg), 0.0, 0.0]))
         self.tree = cKDTree(points)
         self.labels = labels
@@ -60,6 +63,8 @@ class OracleRunner:
                 logits[m, cls] = 5.0
                 if self.mislabel is not None and cls == self.mislabel[0]:
                     logits[m, cls], logits[m, self.mislabel[1]] = 4.0, 5.0
+                if self.hesitate is not None and cls == self.hesitate[0]:
+                    logits[m, self.hesitate[1]] = 4.0
                 center[m] = t + self.rng.normal(0, 0.002, (m.sum(), 3))
                 axes = self.rng.normal(size=(m.sum(), 3))
                 axes *= np.deg2rad(3.0) / np.linalg.norm(axes, axis=1, keepdims=True)
@@ -93,7 +98,7 @@ def scene(catalog):
     return frame, truth, info, {"bunny": bunny, "duck": duck}
 
 
-def make(scene, rotation_off_deg=0.0, mislabel=None, **config):
+def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, **config):
     frame, truth, info, objects = scene
     runner = OracleRunner(
         frame.points,
@@ -102,6 +107,7 @@ def make(scene, rotation_off_deg=0.0, mislabel=None, **config):
         info.num_classes,
         rotation_off_deg=rotation_off_deg,
         mislabel=mislabel,
+        hesitate=hesitate,
     )
     return PoseEstimator(runner, info, objects, PostprocessConfig(**config)), runner
 
@@ -255,6 +261,46 @@ def test_alternative_refine_ratio_skips_classes_far_behind(scene, monkeypatch: p
     assert refined[0.8] < refined[0.0], refined
     with pytest.raises(ValueError, match=r"alternative_refine_ratio must lie in \[0, 1\], got 1.5"):
         PostprocessConfig(alternative_refine_ratio=1.5)
+
+
+def test_alternative_skip_fraction_skips_alternatives_of_a_settled_part(
+    scene, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``alternative_skip_fraction``: a duck the network calls a duck, hesitating towards bunny, is not
+    searched as a bunny once the duck's fit confirms its visible side (the real search runs; it is only
+    counted); a duck the network calls a bunny still is, and still comes back as a duck."""
+    from slprnet.pipeline import estimator as estimator_module
+
+    searched: list[str] = []
+    search = estimator_module.search_instance
+
+    def counted(scene_cloud, R, t, surface, *args, **kwargs):  # type: ignore[no-untyped-def]
+        searched.append("duck" if surface is est.surfaces.get(est.objects["duck"]) else "bunny")
+        return search(scene_cloud, R, t, surface, *args, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "search_instance", counted)
+    pts = scene[0].points
+    _, truth, _, _ = scene
+    counts = {}
+    for labels, skip in (
+        (dict(hesitate=(2, 1)), 0.0),
+        (dict(hesitate=(2, 1)), 0.8),
+        (dict(mislabel=(2, 1)), 0.8),
+    ):
+        searched.clear()
+        est, _ = make(scene, alternative_skip_fraction=skip, **labels)
+        found = est.estimate(pts).instances
+        assert sorted(i.class_name for i in found) == ["bunny", "bunny", "duck"], (labels, skip)
+        for inst, dt, dr, cls in match(found, truth):
+            assert inst.class_index == cls and dt < 1e-3 and dr < 1.0, (labels, skip, inst.class_name, dt, dr)
+        counts[(next(iter(labels)), skip)] = sorted(searched)
+    # Without the gate the duck is searched as both classes; with it, as a duck only.
+    assert counts[("hesitate", 0.0)] == ["bunny", "bunny", "bunny", "duck"], counts
+    assert counts[("hesitate", 0.8)] == ["bunny", "bunny", "duck"], counts
+    # Searched as a bunny first, the duck's fit confirms too little to stop there.
+    assert counts[("mislabel", 0.8)] == ["bunny", "bunny", "bunny", "duck"], counts
+    with pytest.raises(ValueError, match=r"alternative_skip_fraction must lie in \[0, 1\], got 1.5"):
+        PostprocessConfig(alternative_skip_fraction=1.5)
 
 
 def test_passes_merge_votes_in_one_network_call(scene) -> None:

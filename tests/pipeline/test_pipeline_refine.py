@@ -13,7 +13,7 @@ from conftest import render
 
 from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
 from slprnet.geometry.symmetry import Symmetry, rotation_error_deg
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, refine_pose
+from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, point_cloud, refine_pose
 from slprnet.pipeline.types import IcpConfig
 
 
@@ -40,11 +40,13 @@ def errors(R, t, R_true, t_true):
     return float(np.linalg.norm(t - t_true)), float(np.rad2deg(geodesic_angle(R, R_true)))
 
 
+@pytest.mark.parametrize("source_normals", [False, True], ids=["estimated_normals", "mesh_normals"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_icp_from_1cm_5deg_reaches_1mm_1deg(view, bunny, seed: int) -> None:
+def test_icp_from_1cm_5deg_reaches_1mm_1deg(view, bunny, seed: int, source_normals: bool) -> None:
     R_true, t_true, scene, surface, _ = view
     R0, t0 = perturb(R_true, t_true, 5.0, 0.01, seed)
-    R, t, ref = refine_pose(scene, R0, t0, surface, bunny.diameter_m, Symmetry.none(), IcpConfig())
+    config = IcpConfig(source_normals=source_normals)
+    R, t, ref = refine_pose(scene, R0, t0, surface, bunny.diameter_m, Symmetry.none(), config)
     dt, dr = errors(R, t, R_true, t_true)
     assert ref.converged and ref.method == "icp_generalized"
     assert dt < 1e-3 and dr < 1.0, (dt, dr)
@@ -112,3 +114,36 @@ def test_move_limit_rejects_large_jumps(view, bunny) -> None:
     # The reported fitness is that of the returned (network) pose, worse than the refined one's.
     _, _, good = refine_pose(scene, R0, t0, surface, bunny.diameter_m, Symmetry.none(), IcpConfig())
     assert ref.fitness is not None and good.fitness is not None and ref.fitness < good.fitness
+
+
+def test_convergence_tolerance_stops_the_stages_early(view, bunny) -> None:
+    R_true, t_true, scene, surface, _ = view
+    R0, t0 = perturb(R_true, t_true, 5.0, 0.01, 2)
+    # A tolerance of half the fitness and 0.5 m of RMSE stops a stage after its first iteration. One
+    # fine stage (0.05 diameters) takes one generalized-ICP step from 1 cm / 5 degrees off and is left
+    # millimetres short; run to Open3D's own 1e-6 it settles to a fraction of a millimetre.
+    poses = {}
+    for tolerance in (0.5, 1e-6):
+        config = IcpConfig(
+            convergence_tolerance=tolerance, distance_factors=(0.05,), min_fitness=0.0, max_rotation_deg=180.0
+        )
+        R, t, _ = refine_pose(scene, R0, t0, surface, bunny.diameter_m, Symmetry.none(), config)
+        poses[tolerance] = errors(R, t, R_true, t_true)
+    assert poses[1e-6][0] < 1e-3 and poses[1e-6][1] < 1.0, poses
+    assert poses[0.5][0] > 2e-3 and poses[0.5][0] > 5 * poses[1e-6][0], poses
+    for bad in (-1e-3, 1.0):
+        with pytest.raises(ValueError, match="convergence_tolerance and search_convergence_tolerance"):
+            IcpConfig(convergence_tolerance=bad)
+        with pytest.raises(ValueError, match=r"must lie in \[0, 1\)"):
+            IcpConfig(search_convergence_tolerance=bad)
+
+
+def test_point_cloud_carries_normals_of_the_points_shape() -> None:
+    points = np.random.default_rng(0).random((5, 3))
+    normals = np.tile([0.0, 0.0, 1.0], (5, 1))
+    pcd = point_cloud(points, normals)
+    np.testing.assert_allclose(np.asarray(pcd.points), points)
+    np.testing.assert_allclose(np.asarray(pcd.normals), normals)
+    assert not point_cloud(points).has_normals()
+    with pytest.raises(ValueError, match=r"normals must have the shape of points \(5, 3\), got \(4, 3\)"):
+        point_cloud(points, normals[:4])

@@ -172,6 +172,7 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     assert defaults.estimator.config.icp.search_starts == 72 and defaults.estimator.config.passes == 3
     assert defaults.estimator.config.alternative_class_prob == 0.05
     assert defaults.estimator.config.alternative_refine_ratio == 0.5
+    assert defaults.estimator.config.alternative_skip_fraction == 0.0
     assert defaults.estimator.workers.workers == available_cpus()
     defaults.close()
     monkeypatch.setenv("SLPRNET_POSE_SEARCH_STARTS", "0")
@@ -179,10 +180,12 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_CLASS_PROB", "1")
     monkeypatch.setenv("SLPRNET_POSE_WORKERS", "1")
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_REFINE_RATIO", "0")
+    monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION", "0.8")
     fast = make_engine(transport_model)
     assert fast.estimator.config.icp.search_starts == 0 and fast.estimator.config.passes == 1
     assert fast.estimator.config.alternative_class_prob == 1.0 and fast.estimator.workers.workers == 1
     assert fast.estimator.config.alternative_refine_ratio == 0.0
+    assert fast.estimator.config.alternative_skip_fraction == 0.8
     fast.close()
     monkeypatch.setenv("SLPRNET_POSE_PASSES", "0")
     with pytest.raises(ValueError, match="pose_passes"):
