@@ -1,4 +1,4 @@
-"""Two speed facts the pipeline's design rests on, measured side by side in one run:
+"""Three speed facts the pipeline's design rests on, measured side by side in one run:
 ``python benchmarks/model/pipeline_speed.py``.
 
 1. Mean shift of network votes: scikit-learn's ``MeanShift`` (one Python loop per seed) against the
@@ -6,6 +6,11 @@
    three-pass hard frame (~3000 votes around 25 parts plus stray votes); labels compared by adjusted Rand.
 2. Open3D point-to-point ICP, 4 batches of 100 small registrations, serially and on 2 threads of
    :class:`slprnet.pipeline.parallel.WorkerPool` (Open3D releases the GIL, so threads scale).
+3. Open3D generalized ICP the size of a refinement stage (~1000 model samples against ~900 scene points,
+   30 iterations), serially and on 2 threads, with the process's CPU time beside the wall time: a CPU
+   time above the wall time means each call already runs on several cores (Open3D's own thread pool,
+   which ``OMP_NUM_THREADS`` does not limit), so side-by-side calls, threads or requests, have little
+   left to use. Run it again under ``taskset -c 0`` to see what one core takes.
 
 Prints medians over ``--repeats`` runs.
 """
@@ -45,6 +50,24 @@ def icp_batch(_: int) -> None:
         )
 
 
+def gicp_batch(_: int) -> None:
+    rng = np.random.default_rng(1)
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((900, 3)) * 0.1))
+    target.estimate_normals()
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((1000, 3)) * 0.1))
+    criteria = REG.ICPConvergenceCriteria(max_iteration=30)
+    for _ in range(10):
+        REG.registration_generalized_icp(
+            source, target, 0.01, np.eye(4), REG.TransformationEstimationForGeneralizedICP(), criteria
+        )
+
+
+def cpu_and_wall(fn) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    cpu, wall = time.process_time(), time.perf_counter()
+    fn()
+    return time.process_time() - cpu, time.perf_counter() - wall
+
+
 def timed(fn) -> float:  # type: ignore[no-untyped-def]
     start = time.perf_counter()
     fn()
@@ -73,9 +96,16 @@ def main() -> None:
     pool = WorkerPool(2)
     serial = [timed(lambda: [icp_batch(i) for i in range(4)]) for _ in range(args.repeats)]
     threaded = [timed(lambda: pool.map(icp_batch, range(4))) for _ in range(args.repeats)]
-    pool.close()
     a, b = statistics.median(serial), statistics.median(threaded)
     print(f"Open3D ICP, 4 x 100: serial {a:.2f} s, 2 threads {b:.2f} s (x{a / b:.2f})")
+    runs = [cpu_and_wall(lambda: [gicp_batch(i) for i in range(8)]) for _ in range(args.repeats)]
+    cpu, wall = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+    threaded = [timed(lambda: pool.map(gicp_batch, range(8))) for _ in range(args.repeats)]
+    pool.close()
+    print(
+        f"Open3D generalized ICP, 8 x 10: serial {wall:.2f} s wall, {cpu:.2f} s CPU ({cpu / wall:.1f} cores "
+        f"busy); 2 threads {statistics.median(threaded):.2f} s (x{wall / statistics.median(threaded):.2f})"
+    )
 
 
 if __name__ == "__main__":

@@ -1,9 +1,12 @@
 """CPU count and the worker pool that refines a frame's instances side by side.
 
-Why threads: the per-instance work (Open3D ICP, KD-tree queries, the depth test) runs in C++ with the GIL
-released, so threads of one process use every core without copying the scene to other processes. Measured
-on the 2-core machine (``python benchmarks/model/pipeline_speed.py``): 4 x 100 small Open3D point-to-point
-ICPs take 0.49 s serially and 0.35 s on 2 threads (x1.4; the Python between the calls holds the GIL).
+Why threads: the per-instance work (Open3D ICP, KD-tree queries, the depth test) runs in C++, so threads
+of one process overlap it without copying the scene to other processes. What they can add is bounded
+because Open3D already runs each registration on every core (its own thread pool, which
+``OMP_NUM_THREADS`` does not limit). Measured on the 2-core machine (``python
+benchmarks/model/pipeline_speed.py``): 4 x 100 small point-to-point ICPs take 0.53 s serially and 0.40 s on
+2 threads (x1.3); 8 x 10 generalized ICPs of a refinement stage's size 1.90 s serially with 2.0 cores
+busy, 1.76 s on 2 threads (x1.08), and 3.14 s pinned to one core (``taskset -c 0``).
 """
 
 from __future__ import annotations

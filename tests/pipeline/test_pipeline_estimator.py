@@ -268,7 +268,7 @@ def test_alternative_skip_fraction_skips_alternatives_of_a_settled_part(
 ) -> None:
     """``alternative_skip_fraction``: a duck the network calls a duck, hesitating towards bunny, is not
     searched as a bunny once the duck's fit confirms its visible side (the real search runs; it is only
-    counted); a duck the network calls a bunny still is, and still comes back as a duck."""
+    counted); a duck the network calls a bunny is searched as a duck too, and comes back as one."""
     from slprnet.pipeline import estimator as estimator_module
 
     searched: list[str] = []
