@@ -4,8 +4,10 @@
 #
 #   default  the shipped settings: pose search on, 3 passes
 #   fast     the network-pose path: SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1
+#   pick     the shipped settings, each request a robot's pick request: the next part scoring >= 0.5,
+#            the search stopping once it has it (--max-instances 1 --min-score 0.5 --stop-early)
 #
-#   bash benchmarks/service/bench_profiles.sh [OUT_PREFIX]   # writes OUT_PREFIX_{default,fast}.json
+#   bash benchmarks/service/bench_profiles.sh [OUT_PREFIX]   # writes OUT_PREFIX_{default,fast,pick}.json
 #
 # REQUESTS (default 2; a default-profile request takes ~25 s here) and STREAM_SECONDS (15) size the runs;
 # PROFILES ("default fast") picks profiles. The server inherits the environment, e.g. OMP_NUM_THREADS.
@@ -15,13 +17,15 @@ SLPRNET=${SLPRNET:-.venv/bin/slprnet}
 PREFIX=${1:-benchmarks/service/bench}
 REQUESTS=${REQUESTS:-2}
 STREAM_SECONDS=${STREAM_SECONDS:-15}
-PROFILES=${PROFILES:-"default fast"}
+PROFILES=${PROFILES:-"default fast pick"}
 HTTP_PORT=${HTTP_PORT:-18000}
 GRPC_PORT=${GRPC_PORT:-15051}
 
+# bench_profile NAME "BENCH ARGS" [SERVER ENV...]
 bench_profile() {
   local name=$1
-  shift
+  local bench_args=$2
+  shift 2
   env "$@" SLPRNET_HTTP_PORT="$HTTP_PORT" SLPRNET_GRPC_PORT="$GRPC_PORT" SLPRNET_ACCESS_LOG=false \
     "$SLPRNET" serve > "/tmp/slprnet_bench_$name.log" 2>&1 &
   local server=$!
@@ -35,8 +39,10 @@ bench_profile() {
     sleep 1
   done
   local tmp="$PREFIX.$name.partial"
+  # $bench_args is split into words on purpose: it holds several options.
+  # shellcheck disable=SC2086
   if ! "$SLPRNET" bench --http "http://127.0.0.1:$HTTP_PORT" --grpc "127.0.0.1:$GRPC_PORT" \
-    --requests "$REQUESTS" --warmup 1 --stream-seconds "$STREAM_SECONDS" --json > "$tmp"; then
+    --requests "$REQUESTS" --warmup 1 --stream-seconds "$STREAM_SECONDS" $bench_args --json > "$tmp"; then
     kill "$server"
     wait "$server" || true
     rm -f "$tmp"
@@ -51,10 +57,11 @@ bench_profile() {
 
 for profile in $PROFILES; do
   case $profile in
-    default) bench_profile default ;;
-    fast) bench_profile fast SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1 ;;
+    default) bench_profile default "" ;;
+    fast) bench_profile fast "" SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1 ;;
+    pick) bench_profile pick "--max-instances 1 --min-score 0.5 --stop-early" ;;
     *)
-      echo "unknown profile $profile (default, fast)" >&2
+      echo "unknown profile $profile (default, fast, pick)" >&2
       exit 2
       ;;
   esac

@@ -92,6 +92,9 @@ class EstimateOptions:
         min_score: drop detections scoring below this (0..1).
         max_depth: ignore points farther than this z, metres.
         icp: refine poses with ICP (None: the server's default, on).
+        stop_early: search the parts in the network's order (least buried first) and stop once
+            ``max_instances`` of them score at least ``min_score``: the next parts to pick in a fraction of
+            the time of a whole frame, not necessarily the frame's best. Needs ``max_instances``.
     """
 
     frame_id: str = "camera"
@@ -101,6 +104,7 @@ class EstimateOptions:
     min_score: float | None = None
     max_depth: float | None = None
     icp: bool | None = None
+    stop_early: bool = False
 
     @classmethod
     def build(
@@ -112,6 +116,7 @@ class EstimateOptions:
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
     ) -> EstimateOptions:
         """Check and normalise options.
 
@@ -137,6 +142,10 @@ class EstimateOptions:
         for name, value in (("min_score", min_score), ("max_depth", max_depth)):
             if value is not None and not math.isfinite(float(value)):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
+        if not isinstance(stop_early, bool):
+            raise ValueError(f"stop_early must be True or False, got {stop_early!r}")
+        if stop_early and max_instances is None:
+            raise ValueError("stop_early needs max_instances: the count of parts to stop at")
         return cls(
             frame_id=str(frame_id),
             roi=box,
@@ -145,6 +154,7 @@ class EstimateOptions:
             min_score=None if min_score is None else float(min_score),
             max_depth=None if max_depth is None else float(max_depth),
             icp=None if icp is None else bool(icp),
+            stop_early=stop_early,
         )
 
     def query(self) -> dict[str, str]:
@@ -158,6 +168,8 @@ class EstimateOptions:
             params["max_instances"] = str(self.max_instances)
         if self.min_score is not None:
             params["min_score"] = repr(self.min_score)
+        if self.stop_early:
+            params["stop_early"] = "true"
         if self.max_depth is not None:
             params["max_depth"] = repr(self.max_depth)
         if self.icp is not None:

@@ -83,6 +83,7 @@ def _proto_options(options: EstimateOptions) -> Any:
         msg.max_depth = options.max_depth
     if options.min_score is not None:
         msg.min_score = options.min_score
+    msg.stop_early = options.stop_early
     return msg
 
 

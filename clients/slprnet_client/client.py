@@ -116,6 +116,7 @@ def _option_dict(options: EstimateOptions) -> dict[str, Any]:
         "min_score": options.min_score,
         "max_depth": options.max_depth,
         "icp": options.icp,
+        "stop_early": options.stop_early,
     }
 
 
@@ -202,6 +203,7 @@ class PoseClient(_ClientBase):
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
         timeout: float | None = None,
     ) -> PoseResult:
         """Poses of the instances in a point cloud.
@@ -215,13 +217,17 @@ class PoseClient(_ClientBase):
             min_score: drop detections below this score.
             max_depth: ignore points farther than this z (metres).
             icp: ICP refinement on / off (default: on).
+            stop_early: stop once ``max_instances`` parts score at least ``min_score``, searching them in
+                the network's order (a pick request's next parts, fast; see ``EstimateOptions``).
             timeout: seconds for this call (default: the client's).
 
         Raises:
             ValueError: malformed input (before anything is sent).
             PoseServiceError: the server refused the request or could not be reached.
         """
-        options = EstimateOptions.build(frame_id, roi, classes, max_instances, min_score, max_depth, icp)
+        options = EstimateOptions.build(
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+        )
         data, n = encode_cloud(points)
         result: PoseResult = self._t.estimate_cloud(data, n, options, timeout)
         return result
@@ -239,6 +245,7 @@ class PoseClient(_ClientBase):
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
         timeout: float | None = None,
     ) -> PoseResult:
         """Poses of the instances in a depth image.
@@ -254,7 +261,9 @@ class PoseClient(_ClientBase):
             ValueError: malformed input (before anything is sent).
             PoseServiceError: the server refused the request or could not be reached.
         """
-        options = EstimateOptions.build(frame_id, roi, classes, max_instances, min_score, max_depth, icp)
+        options = EstimateOptions.build(
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+        )
         prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
         assert prepared.depth is not None
         data, k, scale = prepared.depth
@@ -302,6 +311,7 @@ class PoseClient(_ClientBase):
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
     ) -> Iterator[StreamResult]:
         """Send frames and yield one :class:`StreamResult` per answered frame, as results arrive.
 
@@ -320,7 +330,9 @@ class PoseClient(_ClientBase):
             ValueError: a malformed frame (the message names its index).
             PoseServiceError: the stream itself failed (e.g. the server went away).
         """
-        options = EstimateOptions.build(frame_id, roi, classes, max_instances, min_score, max_depth, icp)
+        options = EstimateOptions.build(
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+        )
         prepared = (_prepare_frame(f, i, intrinsics, depth_scale, options) for i, f in enumerate(frames))
         if self.transport == "grpc":
             from slprnet_client._grpc import cloud_request, depth_request
@@ -412,10 +424,13 @@ class AsyncPoseClient(_ClientBase):
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
         timeout: float | None = None,
     ) -> PoseResult:
         """See :meth:`PoseClient.estimate`."""
-        options = EstimateOptions.build(frame_id, roi, classes, max_instances, min_score, max_depth, icp)
+        options = EstimateOptions.build(
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+        )
         data, n = encode_cloud(points)
         result: PoseResult = await self._t.estimate_cloud(data, n, options, timeout)
         return result
@@ -433,10 +448,13 @@ class AsyncPoseClient(_ClientBase):
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
         timeout: float | None = None,
     ) -> PoseResult:
         """See :meth:`PoseClient.estimate_depth`."""
-        options = EstimateOptions.build(frame_id, roi, classes, max_instances, min_score, max_depth, icp)
+        options = EstimateOptions.build(
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+        )
         prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
         assert prepared.depth is not None
         data, k, scale = prepared.depth
@@ -478,9 +496,12 @@ class AsyncPoseClient(_ClientBase):
         min_score: float | None = None,
         max_depth: float | None = None,
         icp: bool | None = None,
+        stop_early: bool = False,
     ) -> AsyncIterator[StreamResult]:
         """See :meth:`PoseClient.stream`."""
-        options = EstimateOptions.build(frame_id, roi, classes, max_instances, min_score, max_depth, icp)
+        options = EstimateOptions.build(
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+        )
 
         async def prepared() -> AsyncIterator[_Prepared]:
             index = 0

@@ -96,6 +96,14 @@ def pose_options(
     min_score: Annotated[float | None, Query(description="drop detections scoring below this (0..1)")] = None,
     max_depth: Annotated[float | None, Query(description="ignore points farther than this z, metres")] = None,
     icp: Annotated[bool, Query(description="refine the poses with ICP")] = True,
+    stop_early: Annotated[
+        bool,
+        Query(
+            description="search the parts in the network's order (least buried first) and stop once "
+            "max_instances of them score at least min_score: a pick request's next parts in a fraction of "
+            "the time, not necessarily the frame's best; needs max_instances"
+        ),
+    ] = False,
     frame_id: Annotated[
         str, Query(max_length=256, description="echoed in the response (ROS header.frame_id)")
     ] = "camera",
@@ -109,4 +117,5 @@ def pose_options(
         frame_id=frame_id,
         max_depth=max_depth,
         min_score=min_score,
+        stop_early=stop_early,
     )

@@ -38,6 +38,7 @@ def options_from_proto(request: Any) -> EstimateOptions:
         frame_id=request.frame_id or "camera",
         max_depth=o.max_depth if o.HasField("max_depth") else None,
         min_score=o.min_score if o.HasField("min_score") else None,
+        stop_early=o.stop_early,
     )
 
 

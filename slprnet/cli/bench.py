@@ -9,6 +9,8 @@ generated (physics drop + rendering, :mod:`slprnet.scenes`) and sent as a 16-bit
 3. streaming: frames offered at ``--stream-fps`` for ``--stream-seconds`` on one ``StreamPoses`` call;
    reports the frames answered per second and the frames the server dropped (latest frame wins).
 
+Every request asks for the whole frame, or with ``--max-instances`` / ``--min-score`` / ``--stop-early``
+for what a robot's pick request asks (the next few parts, the search stopping once it has them).
 Errors are counted, never hidden; ``--json`` prints every figure for scripts.
 """
 
@@ -49,6 +51,15 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stream-fps", type=float, default=15.0, help="frame rate offered on the stream")
     parser.add_argument("--stream-seconds", type=float, default=10.0, help="length of the stream run")
     parser.add_argument("--no-icp", action="store_true", help="ask for poses without ICP refinement")
+    parser.add_argument(
+        "--max-instances", type=int, default=None, help="ask for at most this many parts (default: all)"
+    )
+    parser.add_argument("--min-score", type=float, default=None, help="ask for parts scoring at least this")
+    parser.add_argument(
+        "--stop-early",
+        action="store_true",
+        help="a pick request: stop once --max-instances parts reach --min-score (see the API's stop_early)",
+    )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.set_defaults(handler=_bench)
 
@@ -132,13 +143,22 @@ class _Clients:
             "depth_scale": DEPTH_SCALE,
             "icp": not args.no_icp,
         }
+        options = pb.EstimateOptions(icp=not args.no_icp, stop_early=args.stop_early)
+        if args.max_instances is not None:
+            self.params["max_instances"] = args.max_instances
+            options.max_instances = args.max_instances
+        if args.min_score is not None:
+            self.params["min_score"] = args.min_score
+            options.min_score = args.min_score
+        if args.stop_early:
+            self.params["stop_early"] = True
         self.png = png
         self.httpx = httpx
         self.local = threading.local()
         # The server's own per-stage timings of each answered HTTP request (list.append is atomic).
         self.stages: list[dict[str, float]] = []
-        options = [("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)]
-        self.channel = grpc.insecure_channel(args.grpc, options=options)
+        limits = [("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)]
+        self.channel = grpc.insecure_channel(args.grpc, options=limits)
         self.stub = pb_grpc.PoseEstimationStub(self.channel)
         self.grpc = grpc
         k = pb.Intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, width=WIDTH, height=HEIGHT)
@@ -146,7 +166,7 @@ class _Clients:
             depth=pb.DepthImage(
                 data=png, encoding=pb.DEPTH_ENCODING_PNG, intrinsics=k, depth_scale=DEPTH_SCALE
             ),
-            options=pb.EstimateOptions(icp=not args.no_icp),
+            options=options,
         )
 
     def _http_client(self) -> Any:
@@ -270,6 +290,10 @@ def _bench(args: argparse.Namespace) -> int:
         raise CliError("slprnet bench needs httpx (pip install 'slprnet[dev]')") from None
     if args.requests < 1 or args.concurrency < 1 or args.stream_fps <= 0 or args.stream_seconds <= 0:
         raise CliError("--requests, --concurrency, --stream-fps and --stream-seconds must be positive")
+    if args.max_instances is not None and args.max_instances < 1:
+        raise CliError(f"--max-instances must be at least 1, got {args.max_instances}")
+    if args.stop_early and args.max_instances is None:
+        raise CliError("--stop-early needs --max-instances: the count of parts to stop at")
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
     try:
         r = httpx.get(f"{args.http.rstrip('/')}/v1/models", headers=headers, timeout=10)
@@ -292,6 +316,11 @@ def _bench(args: argparse.Namespace) -> int:
                 "png_bytes": len(png),
                 "valid_pixels": int((depth > 0).sum()),
                 "icp": not args.no_icp,
+            },
+            "request": {
+                "max_instances": args.max_instances,
+                "min_score": args.min_score,
+                "stop_early": args.stop_early,
             },
         }
         for _ in range(args.warmup):
@@ -321,6 +350,9 @@ def _bench(args: argparse.Namespace) -> int:
     t, s = results["throughput"], results["stream"]
     icp = "off" if args.no_icp else "on"
     print(f"model {model['name']} {model['version']}; frame {WIDTH}x{HEIGHT}, {n_parts} parts, ICP {icp}")
+    if args.max_instances is not None or args.min_score is not None:
+        stop = ", stop early" if args.stop_early else ""
+        print(f"request: max_instances {args.max_instances}, min_score {args.min_score}{stop}")
     for name, lat in (("HTTP", h), ("gRPC", g)):
         print(
             f"{name} latency: p50 {lat['p50']:.1f} ms, p95 {lat['p95']:.1f} ms, max {lat['max']:.1f} ms "

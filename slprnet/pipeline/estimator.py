@@ -216,6 +216,9 @@ class PoseEstimator:
             return []
         opts = self._options_per_cloud(options, len(clouds))
         filters = [self._class_filter(o) for o in opts]
+        for o in opts:
+            if o.stop_early and o.max_instances is None:
+                raise ValueError("stop_early needs max_instances: the count of instances to stop at")
         pre: list[PreprocessedCloud] = []
         t_pre: list[float] = []
         for cloud, o in zip(clouds, opts, strict=True):
@@ -271,7 +274,8 @@ class PoseEstimator:
                 alternative_classes(votes, instances, self.classes, self.config, keep) if searched else None
             )
             if o.icp and instances:
-                instances = self._refine(instances, SceneCloud(p.full), alternatives)
+                stop_at = (o.max_instances, o.min_score) if o.stop_early and o.max_instances else None
+                instances = self._refine(instances, SceneCloud(p.full), alternatives, stop_at)
             if searched:
                 instances = select_instances(instances, self.config, o.max_instances, o.min_score)
             t_icp = _ms(start)
@@ -369,10 +373,11 @@ class PoseEstimator:
         instances: list[Instance],
         scene: SceneCloud,
         alternatives: Sequence[tuple[int, ...]] | None = None,
+        stop_at: tuple[int, float | None] | None = None,
     ) -> list[Instance]:
         icp: IcpConfig = self.config.icp
         if icp.search_starts > 0:
-            return self._search(instances, scene, alternatives)
+            return self._search(instances, scene, alternatives, stop_at)
 
         def refine_one(inst: Instance) -> Instance:
             spec = self.classes[inst.class_index - 1]
@@ -408,10 +413,16 @@ class PoseEstimator:
         instances: list[Instance],
         scene: SceneCloud,
         alternatives: Sequence[tuple[int, ...]] | None = None,
+        stop_at: tuple[int, float | None] | None = None,
     ) -> list[Instance]:
         """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
         on the worker threads; the score becomes the share of the refined pose's visible side that the
         depth data confirms, and instances that converged onto the same part merge.
+
+        ``stop_at = (count, min_score)`` (:attr:`EstimateOptions.stop_early`) searches the instances in
+        their given order (the network's, best first), as many at a time as there are workers, and stops
+        after the wave that leaves ``count`` distinct instances scoring at least ``min_score`` (default
+        :attr:`PostprocessConfig.min_score`).
 
         An instance with alternative classes is searched as each of them too and keeps the class whose
         fit explains the most observed surface (confirmed area less weighted violations): the share of a
@@ -469,11 +480,25 @@ class PoseEstimator:
                     best_area, best = area, as_class(inst, index, surface, result)
             return best
 
-        found = [
-            inst for inst in self.workers.map(search_one, list(zip(instances, alts, strict=True))) if inst
-        ]
-        found.sort(key=lambda inst: -inst.score)
         diameters = {spec.index: spec.diameter_m for spec in self.classes}
-        return suppress_duplicates(
-            found, diameters, self.config.nms_radius_factor, self.config.nms_across_classes
-        )
+
+        def distinct(found: list[Instance]) -> list[Instance]:
+            ranked = sorted(found, key=lambda inst: -inst.score)
+            return suppress_duplicates(
+                ranked, diameters, self.config.nms_radius_factor, self.config.nms_across_classes
+            )
+
+        jobs = list(zip(instances, alts, strict=True))
+        if stop_at is None:
+            return distinct([inst for inst in self.workers.map(search_one, jobs) if inst])
+        count, min_score = stop_at
+        threshold = self.config.min_score if min_score is None else min_score
+        # Waves as wide as the pool keep every worker busy, and the instances searched depend only on the
+        # worker count, not on which thread finishes first.
+        wave = self.workers.workers
+        found: list[Instance] = []
+        for start in range(0, len(jobs), wave):
+            found += [inst for inst in self.workers.map(search_one, jobs[start : start + wave]) if inst]
+            if sum(inst.score >= threshold for inst in distinct(found)) >= count:
+                break
+        return distinct(found)

@@ -99,10 +99,11 @@ def test_detections_lie_on_the_parts(url, api_key, scene) -> None:
 def test_options_reach_the_server(url, api_key, scene) -> None:
     with PoseClient(url, api_key=api_key) as client:
         one = client.estimate(scene.points, max_instances=1)
+        pick = client.estimate(scene.points, max_instances=1, min_score=0.0, stop_early=True)
         left = client.estimate(scene.points, roi=((-1.0, -1.0, 0.0), (-0.05, 1.0, 2.0)), icp=False)
         with pytest.raises(PoseServiceError) as info:
             client.estimate(scene.points, classes=["no-such-class"])
-    assert len(one.detections) == 1
+    assert len(one.detections) == len(pick.detections) == 1
     assert left.detections and all(d.position[0] < 0.0 for d in left.detections)
     assert "no-such-class" in info.value.detail
 
@@ -146,6 +147,8 @@ def test_malformed_input_fails_before_sending(url, api_key) -> None:
             client.estimate_depth(np.zeros((8, 8), dtype=np.uint16), {**K, "width": 9}, 0.001)
         with pytest.raises(ValueError, match="roi"):
             client.estimate(np.zeros((40, 3)), roi=(1, 2, 3))
+        with pytest.raises(ValueError, match="stop_early needs max_instances"):
+            client.estimate(np.zeros((40, 3)), stop_early=True)
 
 
 def test_api_key_is_required_and_sent(url, api_key, scene) -> None:

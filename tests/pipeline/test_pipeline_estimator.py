@@ -98,7 +98,7 @@ def scene(catalog):
     return frame, truth, info, {"bunny": bunny, "duck": duck}
 
 
-def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, **config):
+def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, **config):
     frame, truth, info, objects = scene
     runner = OracleRunner(
         frame.points,
@@ -109,7 +109,7 @@ def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, **config):
         mislabel=mislabel,
         hesitate=hesitate,
     )
-    return PoseEstimator(runner, info, objects, PostprocessConfig(**config)), runner
+    return PoseEstimator(runner, info, objects, PostprocessConfig(**config), workers=workers), runner
 
 
 def match(instances, truth):
@@ -301,6 +301,55 @@ def test_alternative_skip_fraction_skips_alternatives_of_a_settled_part(
     assert counts[("mislabel", 0.8)] == ["bunny", "bunny", "bunny", "duck"], counts
     with pytest.raises(ValueError, match=r"alternative_skip_fraction must lie in \[0, 1\], got 1.5"):
         PostprocessConfig(alternative_skip_fraction=1.5)
+
+
+def test_stop_early_searches_the_network_order_until_enough_parts_are_found(
+    scene, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``stop_early``: the parts are searched in the network's order, a wave of workers at a time, until
+    ``max_instances`` of them score at least ``min_score`` (the real search runs; it is only counted); the
+    parts returned are the network's first ones, in their true poses; a threshold no part reaches searches
+    them all."""
+    from slprnet.pipeline import estimator as estimator_module
+
+    searched: list[np.ndarray] = []
+    search = estimator_module.search_instance
+
+    def counted(scene_cloud, R, t, *args, **kwargs):  # type: ignore[no-untyped-def]
+        searched.append(np.array(t))
+        return search(scene_cloud, R, t, *args, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "search_instance", counted)
+    pts = scene[0].points
+    _, truth, _, _ = scene
+    one, _ = make(scene, rotation_off_deg=120.0, workers=1)
+    network_order = [i.t for i in one.estimate(pts, EstimateOptions(icp=False)).instances]
+    assert len(network_order) == 3 and not searched
+
+    def ask(est: PoseEstimator, **options) -> list:  # type: ignore[no-untyped-def, type-arg]
+        searched.clear()
+        options.setdefault("min_score", 0.7)
+        return est.estimate(pts, EstimateOptions(stop_early=True, **options)).instances
+
+    for count in (1, 2):
+        found = ask(one, max_instances=count)
+        assert len(found) == count and len(searched) == count, (count, len(searched))
+        # The parts returned are the network's first ones.
+        for inst in found:
+            assert min(np.linalg.norm(inst.t - t) for t in network_order[:count]) < 0.01
+        for inst in found:
+            cls, R, t = min(truth, key=lambda g: np.linalg.norm(g[2] - inst.t))
+            dt, dr = np.linalg.norm(inst.t - t), np.rad2deg(geodesic_angle(inst.R, R))
+            assert inst.class_index == cls and dt < 1e-3 and dr < 1.0 and inst.score >= 0.7, (dt, dr)
+    # Two workers search two parts at a time: the first wave already holds the one part asked for.
+    two, _ = make(scene, rotation_off_deg=120.0, workers=2)
+    assert len(ask(two, max_instances=1)) == 1 and len(searched) == 2
+    # No part confirms 99.9 % of its visible side: every part is searched, none is returned.
+    assert ask(one, max_instances=1, min_score=0.999) == [] and len(searched) == 3
+    # Without the search the option changes nothing.
+    assert len(ask(one, max_instances=2, icp=False)) == 2 and not searched
+    with pytest.raises(ValueError, match="stop_early needs max_instances"):
+        one.estimate(pts, EstimateOptions(stop_early=True))
 
 
 def test_passes_merge_votes_in_one_network_call(scene) -> None:

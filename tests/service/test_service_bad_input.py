@@ -178,6 +178,15 @@ CASES = [
         "'max_instances': Input should be greater",
     ),
     ("icp not a bool", "/v1/poses", RAW, GOOD, {"icp": "maybe"}, 422, "query parameter 'icp'"),
+    (
+        "stop_early without max_instances",
+        "/v1/poses",
+        RAW,
+        GOOD,
+        {"stop_early": "true"},
+        422,
+        "stop_early needs max_instances",
+    ),
     ("negative max_depth", "/v1/poses", RAW, GOOD, {"max_depth": "-1"}, 422, "max_depth must be a positive"),
     (
         "8-bit png",

@@ -43,6 +43,11 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
             "4",
             "--stream-seconds",
             "1",
+            # A pick request's options reach both front ends (without the search, the server's stop_early
+            # changes nothing; the count does).
+            "--max-instances",
+            "1",
+            "--stop-early",
             "--json",
         )
     finally:
@@ -50,9 +55,10 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     assert report["frame"]["parts"] == 3 and report["frame"]["icp"] is True
+    assert report["request"] == {"max_instances": 1, "min_score": None, "stop_early": True}
     for key in ("http_latency_ms", "grpc_latency_ms"):
         lat = report[key]
-        assert lat["requests"] == 2 and lat["errors"] == 0, (key, lat)
+        assert lat["requests"] == 2 and lat["errors"] == 0 and lat["detections"] == 1, (key, lat)
         assert 0 < lat["p50"] <= lat["p95"] <= lat["max"], (key, lat)
     stages = report["http_latency_ms"]["server_stages_ms"]
     assert set(stages) == STAGES, stages
@@ -68,6 +74,8 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
 def test_bench_refuses_bad_arguments_and_an_unreachable_server() -> None:
     proc = bench("--requests", "0")
     assert proc.returncode != 0 and "must be positive" in proc.stderr, proc.stderr
+    proc = bench("--stop-early")
+    assert proc.returncode != 0 and "--stop-early needs --max-instances" in proc.stderr, proc.stderr
     proc = bench("--http", "http://127.0.0.1:9", "--requests", "1")
     assert proc.returncode != 0, proc.stdout
     assert "cannot reach the service at http://127.0.0.1:9" in proc.stderr, proc.stderr

@@ -250,3 +250,53 @@ def test_grpc_stream_of_30_frames_matches_ground_truth(model_server, stream_scen
         assert r.WhichOneof("outcome") == "result", r.error.message
     stream_recalls = [recall(grpc_dets(r.result), scenes[i % 3], catalog) for i, r in enumerate(got)]
     require(min(stream_recalls) >= MIN_RECALL, f"lowest recall over the stream {min(stream_recalls):.2f}")
+
+
+def correct_parts(detections: list[dict], scene, catalog) -> int:
+    """How many detections lie within the Siléane criterion of a ground-truth part of their class, however
+    occluded that part is: a pose a robot could pick."""
+    from slprnet.geometry.pose_distance import pose_distance
+
+    correct = 0
+    for d in detections:
+        spec = catalog.get(d["class_name"])
+        T = np.array(d["matrix"]).reshape(4, 4)
+        correct += any(
+            scene["class_names"][int(c) - 1] == d["class_name"]
+            and pose_distance(T[:3, :3], T[:3, 3], R, t, spec.Lambda, spec.symmetry)
+            < DISTANCE_FACTOR * spec.diameter_m
+            for c, R, t in zip(scene["inst_class"], scene["inst_R"], scene["inst_t"], strict=True)
+        )
+    return correct
+
+
+def test_pick_request_stops_early_with_correct_parts(model_server, scenes, catalog) -> None:
+    """A pick request (``max_instances=3, min_score=0.5, stop_early``) on a full bin, over HTTP and gRPC:
+    the same three parts from both, each scoring at least 0.5 and in a pose within the Siléane criterion
+    of a real part."""
+    scene = scenes[0]
+    pts = full_cloud(scene)
+    http = httpx.post(
+        f"{model_server.url}/v1/poses",
+        content=pts.tobytes(),
+        headers={"content-type": "application/octet-stream"},
+        params={"max_instances": 3, "min_score": 0.5, "stop_early": "true"},
+        timeout=120,
+    )
+    assert http.status_code == 200, http.text
+    dets = http.json()["detections"]
+    channel, stub = grpc_stub(model_server.grpc_target)
+    try:
+        reply = stub.EstimatePoses(
+            pb.EstimatePosesRequest(
+                cloud=pb.PointCloud(data=pts.tobytes(), point_count=len(pts)),
+                options=pb.EstimateOptions(max_instances=3, min_score=0.5, stop_early=True),
+            ),
+            timeout=120,
+        )
+    finally:
+        channel.close()
+    assert same_detections(grpc_dets(reply), dets)
+    assert len(dets) == 3 and all(d["score"] >= 0.5 for d in dets), [d["score"] for d in dets]
+    correct = correct_parts(dets, scene, catalog)
+    require(correct == 3, f"{correct} of the 3 parts of a pick request in a correct pose")

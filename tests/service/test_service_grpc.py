@@ -215,6 +215,11 @@ def test_health_and_reflection(server) -> None:
             "max_instances must be at least 1",
         ),
         (
+            cloud_request(SCENE.points, options=pb.EstimateOptions(stop_early=True)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "stop_early needs max_instances",
+        ),
+        (
             cloud_request(np.zeros((MAX_POINTS + 1, 3))),
             grpc.StatusCode.RESOURCE_EXHAUSTED,
             "exceed the limit",
@@ -252,6 +257,7 @@ def test_health_and_reflection(server) -> None:
         "all NaN",
         "unknown class",
         "max_instances 0",
+        "stop_early without max_instances",
         "too many points",
         "no intrinsics",
         "no encoding",

@@ -85,20 +85,22 @@ class Box(_message.Message):
     def __init__(self, min: _Optional[_Union[Vector3, _Mapping]] = ..., max: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
 
 class EstimateOptions(_message.Message):
-    __slots__ = ("roi", "classes", "max_instances", "icp", "max_depth", "min_score")
+    __slots__ = ("roi", "classes", "max_instances", "icp", "max_depth", "min_score", "stop_early")
     ROI_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     MAX_INSTANCES_FIELD_NUMBER: _ClassVar[int]
     ICP_FIELD_NUMBER: _ClassVar[int]
     MAX_DEPTH_FIELD_NUMBER: _ClassVar[int]
     MIN_SCORE_FIELD_NUMBER: _ClassVar[int]
+    STOP_EARLY_FIELD_NUMBER: _ClassVar[int]
     roi: Box
     classes: _containers.RepeatedScalarFieldContainer[str]
     max_instances: int
     icp: bool
     max_depth: float
     min_score: float
-    def __init__(self, roi: _Optional[_Union[Box, _Mapping]] = ..., classes: _Optional[_Iterable[str]] = ..., max_instances: _Optional[int] = ..., icp: _Optional[bool] = ..., max_depth: _Optional[float] = ..., min_score: _Optional[float] = ...) -> None: ...
+    stop_early: bool
+    def __init__(self, roi: _Optional[_Union[Box, _Mapping]] = ..., classes: _Optional[_Iterable[str]] = ..., max_instances: _Optional[int] = ..., icp: _Optional[bool] = ..., max_depth: _Optional[float] = ..., min_score: _Optional[float] = ..., stop_early: _Optional[bool] = ...) -> None: ...
 
 class EstimatePosesRequest(_message.Message):
     __slots__ = ("cloud", "depth", "options", "frame_id")
