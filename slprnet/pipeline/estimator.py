@@ -420,9 +420,9 @@ class PoseEstimator:
         depth data confirms, and instances that converged onto the same part merge.
 
         ``stop_at = (count, min_score)`` (:attr:`EstimateOptions.stop_early`) searches the instances in
-        their given order (the network's, best first), as many at a time as there are workers, and stops
-        after the wave that leaves ``count`` distinct instances scoring at least ``min_score`` (default
-        :attr:`PostprocessConfig.min_score`).
+        their given order (the network's, best first), as many at a time as there are workers but no more
+        than are still missing, and stops after the wave that leaves ``count`` distinct instances scoring
+        at least ``min_score`` (default :attr:`PostprocessConfig.min_score`).
 
         An instance with alternative classes is searched as each of them too and keeps the class whose
         fit explains the most observed surface (confirmed area less weighted violations): the share of a
@@ -493,12 +493,15 @@ class PoseEstimator:
             return distinct([inst for inst in self.workers.map(search_one, jobs) if inst])
         count, min_score = stop_at
         threshold = self.config.min_score if min_score is None else min_score
-        # Waves as wide as the pool keep every worker busy, and the instances searched depend only on the
-        # worker count, not on which thread finishes first.
-        wave = self.workers.workers
+        # A wave is as wide as the pool but no wider than the parts still missing: a part searched alone
+        # still has both cores (Open3D's registrations use every core), and one more part in the wave is
+        # one more search to wait for (measured, ad hoc: 0.57 s against 0.77 s a mixed bin for one part).
+        # The parts searched depend only on the worker count, not on which thread finishes first.
         found: list[Instance] = []
-        for start in range(0, len(jobs), wave):
-            found += [inst for inst in self.workers.map(search_one, jobs[start : start + wave]) if inst]
-            if sum(inst.score >= threshold for inst in distinct(found)) >= count:
-                break
+        start, missing = 0, count
+        while start < len(jobs) and missing > 0:
+            wave = jobs[start : start + min(self.workers.workers, missing)]
+            found += [inst for inst in self.workers.map(search_one, wave) if inst]
+            start += len(wave)
+            missing = count - sum(inst.score >= threshold for inst in distinct(found))
         return distinct(found)

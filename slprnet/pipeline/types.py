@@ -466,11 +466,11 @@ class EstimateOptions:
         max_depth: optional maximum depth ``z`` in metres.
         min_score: optional override of :attr:`PostprocessConfig.min_score`.
         stop_early: with the pose search, search the instances in the network's order (its score: mean
-            visibility and support, so the least buried parts first), a wave of worker threads at a time,
-            and stop once ``max_instances`` of them score at least ``min_score``: the parts a robot picks
-            next in a fraction of the time of searching every instance. They need not be the best
-            ``max_instances`` of the whole frame. Needs ``max_instances``; without the search (``icp``
-            off or no search starts) it changes nothing.
+            visibility and support, so the least buried parts first), a wave of worker threads at a time
+            (no more parts than are still missing), and stop once ``max_instances`` of them score at least
+            ``min_score``: the parts a robot picks next in a fraction of the time of searching every
+            instance. They need not be the best ``max_instances`` of the whole frame. Needs
+            ``max_instances``; without the search (``icp`` off or no search starts) it changes nothing.
     """
 
     roi: Any = None

@@ -341,9 +341,22 @@ def test_stop_early_searches_the_network_order_until_enough_parts_are_found(
             cls, R, t = min(truth, key=lambda g: np.linalg.norm(g[2] - inst.t))
             dt, dr = np.linalg.norm(inst.t - t), np.rad2deg(geodesic_angle(inst.R, R))
             assert inst.class_index == cls and dt < 1e-3 and dr < 1.0 and inst.score >= 0.7, (dt, dr)
-    # Two workers search two parts at a time: the first wave already holds the one part asked for.
+    # Two workers search two parts at a time, but never more than are still missing: two parts asked
+    # for are one wave of two, one part is one wave of one (waves counted on the real pool).
     two, _ = make(scene, rotation_off_deg=120.0, workers=2)
-    assert len(ask(two, max_instances=1)) == 1 and len(searched) == 2
+    waves: list[int] = []
+    pool_map = two.workers.map
+
+    def counted_map(fn, items):  # type: ignore[no-untyped-def]
+        waves.append(len(items))
+        return pool_map(fn, items)
+
+    monkeypatch.setattr(two.workers, "map", counted_map)
+    assert len(ask(two, max_instances=2)) == 2 and len(searched) == 2 and waves == [2]
+    waves.clear()
+    assert len(ask(two, max_instances=1)) == 1 and len(searched) == 1 and waves == [1]
+    waves.clear()
+    assert ask(two, max_instances=2, min_score=0.999) == [] and waves == [2, 1]
     # No part confirms 99.9 % of its visible side: every part is searched, none is returned.
     assert ask(one, max_instances=1, min_score=0.999) == [] and len(searched) == 3
     # Without the search the option changes nothing.
