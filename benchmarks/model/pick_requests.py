@@ -61,6 +61,8 @@ def main() -> None:
     args = parser.parse_args()
     if args.scenes < 1 or any(k < 1 for k in args.k) or not 0.0 <= args.min_score <= 1.0:
         parser.error("--scenes and --k must be >= 1 and --min-score in [0, 1]")
+    if args.passes is not None and args.passes < 1:
+        parser.error(f"--passes must be >= 1, got {args.passes}")
 
     dataset = load_dataset(args.data)
     names = dataset.object_names
