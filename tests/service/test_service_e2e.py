@@ -76,26 +76,26 @@ def full_cloud(scene) -> np.ndarray:
     return depth_to_points(scene["depth"], fx, fy, cx, cy, float(scene["depth_scale"])).astype(np.float32)
 
 
-def recall(detections: list[dict], scene, catalog) -> float:
+def on_part(detection: dict, scene, i: int, catalog) -> bool:
+    """Whether the detection is ground-truth instance ``i`` by the Siléane criterion: its class, and a
+    Brégier pose distance below 0.1 x diameter."""
     from slprnet.geometry.pose_distance import pose_distance
 
+    name = scene["class_names"][int(scene["inst_class"][i]) - 1]
+    if detection["class_name"] != name:
+        return False
+    spec = catalog.get(name)
+    T = np.array(detection["matrix"]).reshape(4, 4)
+    dist = pose_distance(
+        T[:3, :3], T[:3, 3], scene["inst_R"][i], scene["inst_t"][i], spec.Lambda, spec.symmetry
+    )
+    return bool(dist < DISTANCE_FACTOR * spec.diameter_m)
+
+
+def recall(detections: list[dict], scene, catalog) -> float:
     wanted = [i for i, occ in enumerate(scene["inst_occlusion"]) if occ < MAX_OCCLUSION]
     assert wanted, "the scene has no visible instance"
-    found = 0
-    for i in wanted:
-        name = scene["class_names"][int(scene["inst_class"][i]) - 1]
-        spec = catalog.get(name)
-        threshold = DISTANCE_FACTOR * spec.diameter_m
-        for d in detections:
-            if d["class_name"] != name:
-                continue
-            T = np.array(d["matrix"]).reshape(4, 4)
-            dist = pose_distance(
-                T[:3, :3], T[:3, 3], scene["inst_R"][i], scene["inst_t"][i], spec.Lambda, spec.symmetry
-            )
-            if dist < threshold:
-                found += 1
-                break
+    found = sum(any(on_part(d, scene, i, catalog) for d in detections) for i in wanted)
     return found / len(wanted)
 
 
@@ -253,21 +253,10 @@ def test_grpc_stream_of_30_frames_matches_ground_truth(model_server, stream_scen
 
 
 def correct_parts(detections: list[dict], scene, catalog) -> int:
-    """How many detections lie within the Siléane criterion of a ground-truth part of their class, however
-    occluded that part is: a pose a robot could pick."""
-    from slprnet.geometry.pose_distance import pose_distance
-
-    correct = 0
-    for d in detections:
-        spec = catalog.get(d["class_name"])
-        T = np.array(d["matrix"]).reshape(4, 4)
-        correct += any(
-            scene["class_names"][int(c) - 1] == d["class_name"]
-            and pose_distance(T[:3, :3], T[:3, 3], R, t, spec.Lambda, spec.symmetry)
-            < DISTANCE_FACTOR * spec.diameter_m
-            for c, R, t in zip(scene["inst_class"], scene["inst_R"], scene["inst_t"], strict=True)
-        )
-    return correct
+    """How many detections lie on a ground-truth part (:func:`on_part`), however occluded that part is: a
+    pose a robot could pick."""
+    parts = range(len(scene["inst_class"]))
+    return sum(any(on_part(d, scene, i, catalog) for i in parts) for d in detections)
 
 
 def test_pick_request_stops_early_with_correct_parts(model_server, scenes, catalog) -> None:
