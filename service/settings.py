@@ -11,7 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator
+from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from slprnet.pipeline.parallel import available_cpus
@@ -59,6 +59,11 @@ class Settings(BaseSettings):
         retry_after_s: the ``Retry-After`` advertised with overload answers.
         api_key: when set, required as the ``X-API-Key`` header (HTTP; not on health and metrics) and the
             ``x-api-key`` metadata (gRPC), compared in constant time.
+        processes: estimator processes, each pinned to an equal share of the CPUs this process may use
+            (:mod:`service.core.processes`): N of them estimate N requests side by side where one process's
+            threads cannot, each request with 1/N of the cores (1, the default: estimates run in this
+            process on every core, the lowest latency for one client). At most the CPUs; it is then also
+            the count of requests estimated at once (``max_concurrent`` must be left unset or equal).
         log_level: Python logging level name.
         access_log: log one line per HTTP request.
         warmup: run the model once before reporting ready.
@@ -99,6 +104,7 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(default=120.0, gt=0)
     retry_after_s: int = Field(default=1, ge=1)
     api_key: SecretStr | None = None
+    processes: int = Field(default=1, ge=1, le=256)
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     access_log: bool = True
     warmup: bool = True
@@ -116,6 +122,31 @@ class Settings(BaseSettings):
     )
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
     default_roi: str = "model"
+
+    @field_validator("processes")
+    @classmethod
+    def _processes_fit_the_cpus(cls, value: int) -> int:
+        cpus = available_cpus()
+        if value > cpus:
+            raise ValueError(
+                f"{value} estimator processes need as many CPUs, and this process may use {cpus} "
+                "(two pinned to one CPU would only take turns on it)"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _one_concurrency(self) -> Settings:
+        if (
+            self.processes > 1
+            and "max_concurrent" in self.model_fields_set
+            and self.max_concurrent != self.processes
+        ):
+            raise ValueError(
+                f"max_concurrent {self.max_concurrent} with processes {self.processes}: each estimator "
+                "process estimates one request at a time, so processes is the concurrency; leave "
+                "max_concurrent unset"
+            )
+        return self
 
     @field_validator("default_roi")
     @classmethod

@@ -39,7 +39,7 @@ def get_engine(request: Request) -> InferenceEngine:
     if engine is None:
         raise NotReady("no model is loaded", retry_after_s=settings.retry_after_s)
     if not engine.ready:
-        raise NotReady("the model is warming up or the service is shutting down", settings.retry_after_s)
+        raise NotReady(engine.not_ready_reason, settings.retry_after_s)
     return engine
 
 

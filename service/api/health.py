@@ -19,7 +19,7 @@ def _not_ready(request: Request) -> NotReady | None:
     if engine is None:
         return NotReady("no model is loaded", retry_after_s=retry)
     if not engine.ready:
-        return NotReady("the model is warming up or the service is shutting down", retry_after_s=retry)
+        return NotReady(engine.not_ready_reason, retry_after_s=retry)
     return None
 
 

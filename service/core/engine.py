@@ -7,6 +7,8 @@ ICP) is :class:`slprnet.pipeline.estimator.PoseEstimator`'s; this module adds wh
   explicit onnxruntime thread counts (:class:`~service.settings.Settings`);
 - warm-up: one full estimate (ICP on) on a synthetic cloud before the engine reports ready, so the first
   client does not pay for lazy initialisation (allocator growth, surface sampling of every class);
+- estimator processes (``processes > 1``, :mod:`service.core.processes`): the estimates run in worker
+  processes pinned to their share of the CPUs instead of in this process's threads;
 - admission: ``max_concurrent`` worker threads and at most ``max_queue`` requests waiting for them. A
   request beyond that is refused at once with :class:`~service.core.errors.Overloaded` (HTTP 503 with
   ``Retry-After``, gRPC RESOURCE_EXHAUSTED) instead of joining an unbounded queue; one that waits and runs
@@ -26,9 +28,10 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -44,9 +47,13 @@ from slprnet.pipeline.estimator import (
     PostprocessConfig,
 )
 
+if TYPE_CHECKING:
+    from service.core.processes import EstimatorProcesses
+
 log = logging.getLogger(__name__)
 
 STAGES = ("decode", "queue", "preprocess", "inference", "postprocess", "icp")
+_PROCESSES_LOST = "an estimator process died; the service must be restarted"
 
 
 class ModelUnavailable(Exception):
@@ -86,91 +93,58 @@ def warmup_cloud(diameters: list[float], n_points: int, seed: int = 0) -> np.nda
     return np.concatenate(parts).astype(np.float32)
 
 
-class InferenceEngine:
-    """One model, shared by the HTTP and gRPC front ends.
+def build_estimator(settings: Settings, quiet: bool = False) -> tuple[PoseEstimator, Path]:
+    """The estimator ``settings`` describe: the ONNX model at ``settings.model_path`` with explicit
+    onnxruntime thread counts, and the catalog objects of its classes; also where the model came from.
 
     Args:
-        estimator: the pipeline's estimator (its runner must be thread-safe, as onnxruntime sessions are).
-        settings: limits and timeouts.
-        model_path: where the model came from (reported, not read).
-        metrics: collectors (default: a fresh registry).
+        settings: the model path, thread counts and pose-search settings.
+        quiet: do not log the model loaded (an estimator process, whose server already did).
+
+    Raises:
+        ModelUnavailable: the file is missing or not a usable SLPRNet ONNX model, or a class of the model
+            is not in the object catalog.
     """
+    from slprnet.objects.catalog import load_catalog
+    from slprnet.pipeline.onnx_runner import ModelLoadError, OnnxRunner
 
-    def __init__(
-        self,
-        estimator: PoseEstimator,
-        settings: Settings,
-        model_path: Path | None = None,
-        metrics: ServiceMetrics | None = None,
-    ) -> None:
-        self.estimator = estimator
-        self.settings = settings
-        self.model_path = model_path
-        self.metrics = metrics if metrics is not None else ServiceMetrics()
-        self._executor = concurrent.futures.ThreadPoolExecutor(
-            max_workers=settings.max_concurrent, thread_name_prefix="slprnet-infer"
+    path = Path(settings.model_path)
+    try:
+        runner = OnnxRunner(path, settings.intra_op_threads, settings.inter_op_threads)
+        info = runner.model_info()
+    except FileNotFoundError:
+        raise ModelUnavailable(
+            f"model file not found: {path} (set SLPRNET_MODEL_PATH or pass --model)"
+        ) from None
+    except ModelLoadError as exc:
+        raise ModelUnavailable(str(exc)) from None
+    catalog = load_catalog()
+    missing = [name for name in info.class_names if name not in catalog]
+    if missing:
+        raise ModelUnavailable(
+            f"model {path} detects classes {missing} that are not in the object catalog "
+            f"(known: {catalog.names()}); register them with `slprnet objects add` or set "
+            "SLPRNET_OBJECTS_DIR"
         )
-        self._lock = threading.Lock()
-        self._pending = 0  # submitted and not finished (running + queued)
-        self._running = 0
-        self._ready = False
-        self._draining = False
-        self._closed = False
-        info = self.model_info
-        self.metrics.model_info.labels(
-            name=info.name, version=info.version, n_points=str(info.n_points), k=str(info.k)
-        ).set(1)
-        self.metrics.ready.set(0)
-
-    # -- construction -------------------------------------------------------------------------------
-
-    @classmethod
-    def load(cls, settings: Settings, metrics: ServiceMetrics | None = None) -> InferenceEngine:
-        """Load the ONNX model at ``settings.model_path`` and the catalog objects of its classes.
-
-        Raises:
-            ModelUnavailable: the file is missing or not a usable SLPRNet ONNX model, or a class of the
-                model is not in the object catalog.
-        """
-        from slprnet.objects.catalog import load_catalog
-        from slprnet.pipeline.onnx_runner import ModelLoadError, OnnxRunner
-
-        path = Path(settings.model_path)
-        try:
-            runner = OnnxRunner(path, settings.intra_op_threads, settings.inter_op_threads)
-            info = runner.model_info()
-        except FileNotFoundError:
-            raise ModelUnavailable(
-                f"model file not found: {path} (set SLPRNET_MODEL_PATH or pass --model)"
-            ) from None
-        except ModelLoadError as exc:
-            raise ModelUnavailable(str(exc)) from None
-        catalog = load_catalog()
-        missing = [name for name in info.class_names if name not in catalog]
-        if missing:
-            raise ModelUnavailable(
-                f"model {path} detects classes {missing} that are not in the object catalog "
-                f"(known: {catalog.names()}); register them with `slprnet objects add` or set "
-                "SLPRNET_OBJECTS_DIR"
-            )
-        try:
-            config = PostprocessConfig(
-                passes=settings.pose_passes,
-                alternative_class_prob=settings.pose_alternative_class_prob,
-                alternative_refine_ratio=settings.pose_alternative_refine_ratio,
-                alternative_skip_fraction=settings.pose_alternative_skip_fraction,
-                icp=IcpConfig(search_starts=settings.pose_search_starts),
-            )
-            estimator = PoseEstimator(
-                runner,
-                info,
-                [catalog.get(name) for name in info.class_names],
-                config,
-                workers=settings.pose_workers,
-                default_roi=settings.default_roi_box(),
-            )
-        except ValueError as exc:
-            raise ModelUnavailable(f"model {path}: {exc}") from None
+    try:
+        config = PostprocessConfig(
+            passes=settings.pose_passes,
+            alternative_class_prob=settings.pose_alternative_class_prob,
+            alternative_refine_ratio=settings.pose_alternative_refine_ratio,
+            alternative_skip_fraction=settings.pose_alternative_skip_fraction,
+            icp=IcpConfig(search_starts=settings.pose_search_starts),
+        )
+        estimator = PoseEstimator(
+            runner,
+            info,
+            [catalog.get(name) for name in info.class_names],
+            config,
+            workers=settings.pose_workers,
+            default_roi=settings.default_roi_box(),
+        )
+    except ValueError as exc:
+        raise ModelUnavailable(f"model {path}: {exc}") from None
+    if not quiet:
         log.info(
             "loaded model %s %s from %s: classes %s, N=%d, K=%d, onnxruntime threads %d/%d",
             info.name,
@@ -182,26 +156,111 @@ class InferenceEngine:
             settings.intra_op_threads,
             settings.inter_op_threads,
         )
-        return cls(estimator, settings, model_path=path, metrics=metrics)
+    return estimator, path
 
-    def warm_up(self) -> float:
-        """Run one full estimate on a synthetic cloud, then report ready; returns its wall time in ms.
+
+def warm_up_estimator(estimator: PoseEstimator, model_path: Path | None = None) -> float:
+    """One full estimate (ICP on) on a synthetic cloud, after sampling every class's surface, so that the
+    first request does not pay for lazy initialisation; returns its wall time in ms.
+
+    Raises:
+        ModelUnavailable: the model fails on it (e.g. outputs that break the model contract).
+    """
+    start = time.perf_counter()
+    for obj in estimator.objects.values():
+        estimator.surfaces.get(obj)  # sample each class's surface once, not in a request
+    cloud = warmup_cloud([c.diameter_m for c in estimator.classes], estimator.model_info.n_points)
+    try:
+        # The synthetic view need not lie in the model's crop (the training bin's cavity, which may
+        # exclude a floor 1 m away): its own box keeps every point, so the warm-up runs the network and
+        # ICP on the whole view whatever the default crop is.
+        box = np.stack([cloud.min(0), cloud.max(0)]).astype(np.float64)
+        estimator.estimate(cloud, EstimateOptions(roi=box, icp=True))
+    except Exception as exc:
+        raise ModelUnavailable(f"model {model_path} failed its warm-up run: {exc}") from exc
+    return (time.perf_counter() - start) * 1000.0
+
+
+class InferenceEngine:
+    """One model, shared by the HTTP and gRPC front ends.
+
+    Args:
+        estimator: the pipeline's estimator (its runner must be thread-safe, as onnxruntime sessions are).
+        settings: limits and timeouts.
+        model_path: where the model came from (reported, not read).
+        metrics: collectors (default: a fresh registry).
+        processes: estimator processes to run the estimates in (the engine closes them); None runs them
+            on ``estimator`` in this process. With processes, ``estimator`` only describes the model.
+    """
+
+    def __init__(
+        self,
+        estimator: PoseEstimator,
+        settings: Settings,
+        model_path: Path | None = None,
+        metrics: ServiceMetrics | None = None,
+        processes: EstimatorProcesses | None = None,
+    ) -> None:
+        self.estimator = estimator
+        self.settings = settings
+        self.model_path = model_path
+        self.metrics = metrics if metrics is not None else ServiceMetrics()
+        self.processes = processes
+        # Each estimator process estimates one request at a time.
+        self.concurrency = settings.max_concurrent if processes is None else processes.processes
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            max_workers=self.concurrency, thread_name_prefix="slprnet-infer"
+        )
+        self._lock = threading.Lock()
+        self._pending = 0  # submitted and not finished (running + queued)
+        self._running = 0
+        self._ready = False
+        self._draining = False
+        self._closed = False
+        self._broken = False
+        info = self.model_info
+        self.metrics.model_info.labels(
+            name=info.name, version=info.version, n_points=str(info.n_points), k=str(info.k)
+        ).set(1)
+        self.metrics.ready.set(0)
+
+    # -- construction -------------------------------------------------------------------------------
+
+    @classmethod
+    def load(cls, settings: Settings, metrics: ServiceMetrics | None = None) -> InferenceEngine:
+        """Load the ONNX model at ``settings.model_path`` and the catalog objects of its classes, and start
+        the estimator processes when ``settings.processes > 1`` (they load and warm up in :meth:`warm_up`).
 
         Raises:
-            ModelUnavailable: the model fails on it (e.g. outputs that break the model contract).
+            ModelUnavailable: the file is missing or not a usable SLPRNet ONNX model, or a class of the
+                model is not in the object catalog.
+        """
+        estimator, path = build_estimator(settings)
+        processes = None
+        if settings.processes > 1:
+            from service.core.processes import EstimatorProcesses
+
+            processes = EstimatorProcesses(settings.model_dump(exclude_unset=True), settings.processes)
+        return cls(estimator, settings, model_path=path, metrics=metrics, processes=processes)
+
+    def warm_up(self) -> float:
+        """Run one full estimate on a synthetic cloud (in every estimator process, when there are several),
+        then report ready; returns its wall time in ms.
+
+        Raises:
+            ModelUnavailable: the model fails on it (e.g. outputs that break the model contract), or an
+                estimator process failed to start.
         """
         start = time.perf_counter()
-        for obj in self.estimator.objects.values():
-            self.estimator.surfaces.get(obj)  # sample each class's surface once, not in a request
-        cloud = warmup_cloud([c.diameter_m for c in self.estimator.classes], self.model_info.n_points)
-        try:
-            # The synthetic view need not lie in the model's crop (the training bin's cavity, which may
-            # exclude a floor 1 m away): its own box keeps every point, so the warm-up runs the network and
-            # ICP on the whole view whatever the default crop is.
-            box = np.stack([cloud.min(0), cloud.max(0)]).astype(np.float64)
-            self.estimator.estimate(cloud, EstimateOptions(roi=box, icp=True))
-        except Exception as exc:
-            raise ModelUnavailable(f"model {self.model_path} failed its warm-up run: {exc}") from exc
+        if self.processes is None:
+            warm_up_estimator(self.estimator, self.model_path)
+        else:
+            try:
+                workers = self.processes.warm_up()
+            except Exception as exc:
+                raise ModelUnavailable(f"the estimator processes failed to start: {exc!r}") from exc
+            for pid, cpus, ms in workers:
+                log.info("estimator process %d on CPUs %s warmed up in %.0f ms", pid, cpus, ms)
         ms = (time.perf_counter() - start) * 1000.0
         log.info("warm-up done in %.0f ms", ms)
         self.set_ready()
@@ -215,7 +274,14 @@ class InferenceEngine:
     @property
     def ready(self) -> bool:
         """Loaded, warmed up and not shutting down (what readiness probes report)."""
-        return self._ready and not self._draining
+        return self._ready and not self._draining and not self._broken
+
+    @property
+    def not_ready_reason(self) -> str:
+        """Why the engine is not ready, for the 503 answers (meaningful only while :attr:`ready` is False)."""
+        if self._broken:
+            return _PROCESSES_LOST
+        return "the model is warming up or the service is shutting down"
 
     @property
     def model_info(self) -> ModelInfo:
@@ -261,17 +327,20 @@ class InferenceEngine:
             Overloaded: ``max_concurrent`` running and ``max_queue`` waiting already.
         """
         retry = self.settings.retry_after_s
+        if self._broken:
+            self.metrics.rejected.labels(reason="not_ready").inc()
+            raise NotReady(_PROCESSES_LOST, retry_after_s=retry)
         if self._closed or not self._ready:
             self.metrics.rejected.labels(reason="not_ready").inc()
             state = "shutting down" if self._closed else "warming up"
             raise NotReady(f"the service is {state}; retry in {retry} s", retry_after_s=retry)
-        capacity = self.settings.max_concurrent + self.settings.max_queue
+        capacity = self.concurrency + self.settings.max_queue
         with self._lock:
             if self._pending >= capacity:
                 self.metrics.rejected.labels(reason="overloaded").inc()
                 raise Overloaded(
                     f"overloaded: {self._running} requests running and {self._pending - self._running} "
-                    f"queued (limits: {self.settings.max_concurrent} concurrent, {self.settings.max_queue} "
+                    f"queued (limits: {self.concurrency} concurrent, {self.settings.max_queue} "
                     f"queued); retry in {retry} s",
                     retry_after_s=retry,
                 )
@@ -345,18 +414,34 @@ class InferenceEngine:
 
     def _cloud_now(self, points: np.ndarray, options: EstimateOptions) -> EstimateResult:
         try:
+            if self.processes is not None:
+                return self.processes.estimate_cloud(points, options)
             return self.estimator.estimate(points, options)
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
+        except BrokenProcessPool:
+            raise self._processes_lost() from None
 
     def _depth_now(
         self, depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, options: EstimateOptions
     ) -> EstimateResult:
         k = intrinsics
         try:
+            if self.processes is not None:
+                return self.processes.estimate_depth(depth, (k.fx, k.fy, k.cx, k.cy), depth_scale, options)
             return self.estimator.estimate_depth(depth, k.fx, k.fy, k.cx, k.cy, depth_scale, options)
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
+        except BrokenProcessPool:
+            raise self._processes_lost() from None
+
+    def _processes_lost(self) -> NotReady:
+        """An estimator process died (killed, out of memory): the pool cannot estimate any more, so the
+        engine reports not ready for good and the orchestrator restarts the service."""
+        log.error("an estimator process died: the service stays not ready until it is restarted")
+        self._broken = True
+        self.metrics.ready.set(0)
+        return NotReady(_PROCESSES_LOST, retry_after_s=self.settings.retry_after_s)
 
     def _check_cloud_size(self, points: np.ndarray) -> None:
         n = points.shape[0] if points.ndim else 0
@@ -443,4 +528,6 @@ class InferenceEngine:
         self.begin_shutdown()
         self._closed = True
         self._executor.shutdown(wait=True)
+        if self.processes is not None:
+            self.processes.close()
         self.estimator.workers.close()

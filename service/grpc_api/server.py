@@ -88,10 +88,7 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse``; raises :class:`ServiceError`."""
         engine = self.engine
         if not engine.ready:
-            raise NotReady(
-                "the model is warming up or the service is shutting down",
-                retry_after_s=self.settings.retry_after_s,
-            )
+            raise NotReady(engine.not_ready_reason, retry_after_s=self.settings.retry_after_s)
         options = options_from_proto(request)
         which = request.WhichOneof("input")
         max_points = self.settings.max_points

@@ -26,6 +26,7 @@ _OPTIONS: list[tuple[str, str, type, str]] = [
     ("--max-points", "max_points", int, "largest cloud (points) or depth image (pixels) (default 2000000)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest HTTP body (default 64 MiB)"),
     ("--request-timeout", "request_timeout_s", float, "seconds a request may wait and run (default 30)"),
+    ("--processes", "processes", int, "estimator processes, each pinned to a share of the CPUs (default 1)"),
     ("--log-level", "log_level", str, "DEBUG, INFO, WARNING or ERROR (default INFO)"),
 ]
 

@@ -58,8 +58,9 @@ def _write_merged(sources: Sequence[str | os.PathLike[str]], datasets: list, tar
     entries: list[dict[str, Any]] = []
     for ds in datasets:
         for entry in ds.manifest["scenes"]:
-            new = dict(entry, index=len(entries), file=scene_file_name(len(entries)))
-            src_file, dst_file = ds.root / entry["file"], target / new["file"]
+            file_name = scene_file_name(len(entries))
+            new: dict[str, Any] = {**entry, "index": len(entries), "file": file_name}
+            src_file, dst_file = ds.root / entry["file"], target / file_name
             try:
                 os.link(src_file, dst_file)
             except OSError:
