@@ -26,6 +26,8 @@ import logging
 import multiprocessing
 import os
 import signal
+import threading
+import time
 from collections.abc import Sequence
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -42,6 +44,9 @@ __all__ = ["EstimatorProcesses", "cpu_shares"]
 
 # Longest a worker waits for the others during the pool's warm-up (each warms up on its own share).
 _WARM_UP_TIMEOUT_S = 600.0
+
+# How often a worker checks that the server process is still there.
+_PARENT_POLL_S = 1.0
 
 # The worker process's estimator and the pool's warm-up barrier (set by its initializer).
 _ESTIMATOR: PoseEstimator | None = None
@@ -83,6 +88,7 @@ def _start_worker(fields: dict[str, Any], shares: Any, barrier: Any) -> None:
     _BARRIER = barrier
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     os.sched_setaffinity(0, shares.get(timeout=10))
     # Imported only now: the thread pools they size must see this process's CPUs.
     from service.core.engine import build_estimator
@@ -94,6 +100,17 @@ def _start_worker(fields: dict[str, Any], shares: Any, barrier: Any) -> None:
         level=settings.log_level, format="%(asctime)s %(levelname)s [%(process)d] %(name)s: %(message)s"
     )
     _ESTIMATOR, _MODEL_PATH = build_estimator(settings, quiet=True)
+
+
+def _exit_with_parent(parent: int) -> None:
+    """End this worker once the server process is gone (killed with SIGKILL, it cannot stop its pool).
+
+    Why a poll: a worker holds both ends of the pool's queues, so it never reads an end of file from a dead
+    server, and ``PR_SET_PDEATHSIG`` would fire when the server *thread* that started it exits.
+    """
+    while os.getppid() == parent:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(0)
 
 
 def _estimator() -> PoseEstimator:

@@ -161,6 +161,22 @@ def test_a_dead_estimator_process_turns_the_service_not_ready(tmp_path, transpor
     assert "an estimator process died" in multi.log()
 
 
+@needs_two_cpus
+def test_estimator_processes_end_with_a_killed_server(tmp_path, transport_model) -> None:
+    """SIGKILL leaves the server no chance to stop its pool: the workers notice and exit on their own."""
+    multi = start_server(transport_model, tmp_path / "sigkill.log", processes=2)
+    workers = estimator_processes(multi.proc.pid)
+    assert len(workers) == 2
+    multi.proc.kill()
+    multi.proc.wait(10)
+    deadline = time.monotonic() + 15
+    while (
+        alive := [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+    ) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not alive, f"estimator processes {alive} outlived their server"
+
+
 def run_serve(model, *args: str) -> subprocess.CompletedProcess[str]:
     env = server_env(model, http_port=0, grpc_port=0)
     return subprocess.run(
