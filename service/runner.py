@@ -72,7 +72,7 @@ async def serve(engine: InferenceEngine, settings: Settings, stop: asyncio.Event
     """Serve until ``stop`` is set (default: until SIGTERM / SIGINT).
 
     Raises:
-        ModelUnavailable: the warm-up failed.
+        ModelUnavailable: the warm-up failed, or the engine stopped serving (an estimator process died).
         OSError: a port cannot be bound.
     """
     loop = asyncio.get_running_loop()
@@ -121,10 +121,13 @@ async def serve(engine: InferenceEngine, settings: Settings, stop: asyncio.Event
             settings.grpc_host,
             grpc_server.port,
         )
-        if settings.warmup:
-            await asyncio.to_thread(engine.warm_up)
-        else:
-            engine.set_ready()
+
+        # The engine's fatal error (an estimator process died) stops the server like a signal does.
+        def stop_on_failure() -> None:
+            loop.call_soon_threadsafe(stop.set)
+
+        engine.on_fatal = stop_on_failure
+        await asyncio.to_thread(engine.warm_up, settings.warmup)
         await grpc_server.set_serving(True)
         log.info("ready: model %s %s", engine.model_info.name, engine.model_info.version)
         stop_task = asyncio.create_task(stop.wait())
@@ -138,6 +141,8 @@ async def serve(engine: InferenceEngine, settings: Settings, stop: asyncio.Event
             await http_task
         await asyncio.to_thread(engine.close)
         log.info("stopped")
+    if engine.failed:
+        raise ModelUnavailable(engine.not_ready_reason)
 
 
 def run(settings: Settings) -> None:

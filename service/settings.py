@@ -52,7 +52,8 @@ class Settings(BaseSettings):
             use, and 1; sequential execution leaves the cores to one operator at a time).
         max_body_bytes: largest accepted HTTP body (gRPC messages are limited to 64 MB).
         max_points: largest accepted cloud (points) or depth image (pixels).
-        max_concurrent: requests estimated at the same time (the inference worker threads).
+        max_concurrent: requests estimated at the same time (the inference worker threads; with
+            ``processes > 1`` it is ``processes``).
         max_queue: requests allowed to wait for a worker; beyond that the service answers 503 / gRPC
             RESOURCE_EXHAUSTED at once instead of queueing without bound.
         request_timeout_s: longest a request may wait and run before the service gives up on it (503).

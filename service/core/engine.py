@@ -9,7 +9,8 @@ ICP) is :class:`slprnet.pipeline.estimator.PoseEstimator`'s; this module adds wh
   client does not pay for lazy initialisation (allocator growth, surface sampling of every class);
 - estimator processes (``processes > 1``, :mod:`service.core.processes`): the estimates run in worker
   processes pinned to their share of the CPUs instead of in this process's threads;
-- admission: ``max_concurrent`` worker threads and at most ``max_queue`` requests waiting for them. A
+- admission: ``max_concurrent`` worker threads (``processes`` of them with estimator processes) and at
+  most ``max_queue`` requests waiting for them. A
   request beyond that is refused at once with :class:`~service.core.errors.Overloaded` (HTTP 503 with
   ``Retry-After``, gRPC RESOURCE_EXHAUSTED) instead of joining an unbounded queue; one that waits and runs
   longer than ``request_timeout_s`` is given up (cancelled if it has not started);
@@ -168,7 +169,9 @@ def warm_up_estimator(estimator: PoseEstimator, model_path: Path | None = None) 
     """
     start = time.perf_counter()
     for obj in estimator.objects.values():
-        estimator.surfaces.get(obj)  # sample each class's surface once, not in a request
+        # Each class's surface samples and the size of its usual visible side (what instance scores are
+        # taken over) are computed once, here rather than in the first request that meets the class.
+        estimator.surfaces.get(obj).typical_visible(estimator.config.icp.facing_cos)
     cloud = warmup_cloud([c.diameter_m for c in estimator.classes], estimator.model_info.n_points)
     try:
         # The synthetic view need not lie in the model's crop (the training bin's cavity, which may
@@ -218,6 +221,8 @@ class InferenceEngine:
         self._draining = False
         self._closed = False
         self._broken = False
+        # Called (from any thread) when the engine can no longer serve: the runner stops the server.
+        self.on_fatal: Callable[[], None] | None = None
         info = self.model_info
         self.metrics.model_info.labels(
             name=info.name, version=info.version, n_points=str(info.n_points), k=str(info.k)
@@ -235,34 +240,40 @@ class InferenceEngine:
             ModelUnavailable: the file is missing or not a usable SLPRNet ONNX model, or a class of the
                 model is not in the object catalog.
         """
-        estimator, path = build_estimator(settings)
         processes = None
         if settings.processes > 1:
             from service.core.processes import EstimatorProcesses
 
+            # This process's estimator then only describes the model (the workers estimate): one thread.
+            estimator, path = build_estimator(
+                settings.model_copy(update={"intra_op_threads": 1, "inter_op_threads": 1, "pose_workers": 1})
+            )
             processes = EstimatorProcesses(settings.model_dump(exclude_unset=True), settings.processes)
+        else:
+            estimator, path = build_estimator(settings)
         return cls(estimator, settings, model_path=path, metrics=metrics, processes=processes)
 
-    def warm_up(self) -> float:
-        """Run one full estimate on a synthetic cloud (in every estimator process, when there are several),
-        then report ready; returns its wall time in ms.
+    def warm_up(self, estimate: bool = True) -> float:
+        """Run one full estimate on a synthetic cloud, then report ready; returns its wall time in ms.
+
+        With estimator processes, every worker is started here and warms up on its own share of the CPUs;
+        ``estimate=False`` (``SLPRNET_WARMUP=false``) still starts them, only without the synthetic
+        estimate (in one process it only reports ready).
 
         Raises:
             ModelUnavailable: the model fails on it (e.g. outputs that break the model contract), or an
                 estimator process failed to start.
         """
         start = time.perf_counter()
-        if self.processes is None:
+        if self.processes is not None:
+            for pid, cpus, ms in self.processes.start(estimate, on_death=self._processes_died):
+                warmed = "" if ms is None else f", warmed up in {ms:.0f} ms"
+                log.info("estimator process %d on CPUs %s%s", pid, cpus, warmed)
+        elif estimate:
             warm_up_estimator(self.estimator, self.model_path)
-        else:
-            try:
-                workers = self.processes.warm_up()
-            except Exception as exc:
-                raise ModelUnavailable(f"the estimator processes failed to start: {exc!r}") from exc
-            for pid, cpus, ms in workers:
-                log.info("estimator process %d on CPUs %s warmed up in %.0f ms", pid, cpus, ms)
         ms = (time.perf_counter() - start) * 1000.0
-        log.info("warm-up done in %.0f ms", ms)
+        if estimate:
+            log.info("warm-up done in %.0f ms", ms)
         self.set_ready()
         return ms
 
@@ -275,6 +286,11 @@ class InferenceEngine:
     def ready(self) -> bool:
         """Loaded, warmed up and not shutting down (what readiness probes report)."""
         return self._ready and not self._draining and not self._broken
+
+    @property
+    def failed(self) -> bool:
+        """The engine can no longer estimate (an estimator process died) and will not recover."""
+        return self._broken
 
     @property
     def not_ready_reason(self) -> str:
@@ -436,12 +452,21 @@ class InferenceEngine:
             raise self._processes_lost() from None
 
     def _processes_lost(self) -> NotReady:
-        """An estimator process died (killed, out of memory): the pool cannot estimate any more, so the
-        engine reports not ready for good and the orchestrator restarts the service."""
-        log.error("an estimator process died: the service stays not ready until it is restarted")
-        self._broken = True
-        self.metrics.ready.set(0)
+        self._processes_died()
         return NotReady(_PROCESSES_LOST, retry_after_s=self.settings.retry_after_s)
+
+    def _processes_died(self) -> None:
+        """An estimator process died (killed, out of memory): the pool cannot estimate any more, so the
+        engine reports not ready for good and asks its server to stop (:attr:`on_fatal`), whose exit
+        lets the orchestrator start the service again."""
+        with self._lock:
+            first, self._broken = not self._broken, True
+        if not first:
+            return
+        log.error("an estimator process died: the service is not ready and stops")
+        self.metrics.ready.set(0)
+        if self.on_fatal is not None:
+            self.on_fatal()
 
     def _check_cloud_size(self, points: np.ndarray) -> None:
         n = points.shape[0] if points.ndim else 0

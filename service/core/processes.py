@@ -11,44 +11,49 @@ client alone waits longer than with one process (``benchmarks/service/README.md`
 How: the front ends, admission, metrics and readiness stay in the server process (:mod:`service.core.
 engine`); only the estimate itself (the :class:`~slprnet.pipeline.estimator.PoseEstimator` call) is sent to
 the pool, whose workers take requests from one shared queue, so the next request goes to whichever process
-is free. Each worker pins itself to its CPUs before anything sizes a thread pool from them (onnxruntime,
-Open3D's, the pose workers'), builds its own estimator from the same settings and warms it up. Workers
-ignore SIGINT and SIGTERM: the server process shuts them down after the requests in flight have finished.
-A worker that dies breaks the pool (:class:`concurrent.futures.process.BrokenProcessPool`); the engine then
-reports not ready for good, for the orchestrator to restart the service.
+is free. Each worker pins itself (every thread it has) to its CPUs before anything sizes a thread pool
+from them (onnxruntime, OpenMP, the pose workers'), caps the thread settings it inherits at its share,
+builds its own estimator from the same settings and warms it up. Workers ignore SIGINT (a terminal's Ctrl+C
+reaches the whole process group; the server shuts them down after the requests in flight have finished)
+and exit once the server process is gone. A worker that dies breaks the pool: a watcher thread notices at
+once, the engine reports not ready, and the server shuts down and exits non-zero, for whatever runs it (a
+container's restart policy, Kubernetes) to start it again.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
-import contextlib
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
+from threading import BrokenBarrierError
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from slprnet.pipeline.estimator import EstimateOptions, EstimateResult
-
+# Only what a spawned worker can import before it has pinned itself: the heavy libraries (numpy's BLAS,
+# Open3D, onnxruntime) start thread pools when they load, so they are imported after the pinning.
 if TYPE_CHECKING:
-    from slprnet.pipeline.estimator import PoseEstimator
+    import numpy as np
+
+    from slprnet.pipeline.estimator import EstimateOptions, EstimateResult, PoseEstimator
 
 __all__ = ["EstimatorProcesses", "cpu_shares"]
 
-# Longest a worker waits for the others during the pool's warm-up (each warms up on its own share).
-_WARM_UP_TIMEOUT_S = 600.0
+log = logging.getLogger(__name__)
+
+# Longest a worker waits for the others while the pool starts (each warms up on its own share).
+_START_TIMEOUT_S = 600.0
 
 # How often a worker checks that the server process is still there.
 _PARENT_POLL_S = 1.0
 
-# The worker process's estimator and the pool's warm-up barrier (set by its initializer).
+# The worker process's estimator and the pool's start barrier (set by its initializer).
 _ESTIMATOR: PoseEstimator | None = None
 _MODEL_PATH: Path | None = None
 _BARRIER: Any = None
@@ -82,20 +87,37 @@ def cpu_shares(cpus: Sequence[int], processes: int) -> list[list[int]]:
     return shares
 
 
-def _start_worker(fields: dict[str, Any], shares: Any, barrier: Any) -> None:
+def _pin(cpus: list[int]) -> None:
+    """Pin every thread of this process to ``cpus`` (the affinity call pins only the calling thread)."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), cpus)
+        except ProcessLookupError:
+            continue  # the thread has exited meanwhile
+
+
+def _start_worker(fields: dict[str, Any], shares: Any, barrier: Any, server_pid: int) -> None:
     """Initializer of a worker process (spawned: a fresh interpreter)."""
     global _ESTIMATOR, _MODEL_PATH, _BARRIER
     _BARRIER = barrier
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
-    os.sched_setaffinity(0, shares.get(timeout=10))
-    # Imported only now: the thread pools they size must see this process's CPUs.
+    threading.Thread(target=_exit_with_parent, args=(server_pid,), daemon=True).start()
+    cpus = shares.get(timeout=10)
+    _pin(cpus)
+    # OpenMP (Open3D's ICP) sizes its pool from this when it first runs, after the pinning.
+    os.environ["OMP_NUM_THREADS"] = str(min(int(os.environ.get("OMP_NUM_THREADS", len(cpus))), len(cpus)))
     from service.core.engine import build_estimator
     from service.settings import Settings
 
-    # One estimator of the pool: its own threads are its CPUs' (processes=1 is what it is).
+    # One estimator of the pool (processes=1 is what it is), with no more threads than its CPUs even where
+    # the environment sets thread counts for the whole server.
     settings = Settings(**{**fields, "processes": 1, "max_concurrent": 1})
+    settings = settings.model_copy(
+        update={
+            "intra_op_threads": min(settings.intra_op_threads, len(cpus)),
+            "pose_workers": min(settings.pose_workers, len(cpus)),
+        }
+    )
     logging.basicConfig(
         level=settings.log_level, format="%(asctime)s %(levelname)s [%(process)d] %(name)s: %(message)s"
     )
@@ -119,17 +141,17 @@ def _estimator() -> PoseEstimator:
     return _ESTIMATOR
 
 
-def _warm_up() -> tuple[int, list[int], float]:
-    """Warm this worker's estimator up, then wait for the others: each worker takes exactly one of the
-    pool's warm-up tasks. Returns ``(pid, cpus, milliseconds)``."""
+def _start(warm: bool) -> tuple[int, list[int], float | None]:
+    """Warm this worker's estimator up (when ``warm``), then wait for the others: each worker takes
+    exactly one of the pool's start tasks. Returns ``(pid, cpus, warm-up milliseconds or None)``."""
     from service.core.engine import warm_up_estimator
 
     try:
-        ms = warm_up_estimator(_estimator(), _MODEL_PATH)
+        ms = warm_up_estimator(_estimator(), _MODEL_PATH) if warm else None
     except BaseException:
         _BARRIER.abort()  # the others stop waiting for this one (BrokenBarrierError)
         raise
-    _BARRIER.wait(_WARM_UP_TIMEOUT_S)
+    _BARRIER.wait(_START_TIMEOUT_S)
     return os.getpid(), sorted(os.sched_getaffinity(0)), ms
 
 
@@ -166,33 +188,56 @@ class EstimatorProcesses:
             queue.put(share)
         self._queue = queue  # kept open until every worker has taken its share
         # Synchronisation objects reach spawned processes only as their start arguments, hence here.
+        self._barrier = ctx.Barrier(processes)
         self._pool = concurrent.futures.ProcessPoolExecutor(
             max_workers=processes,
             mp_context=ctx,
             initializer=_start_worker,
-            initargs=(fields, queue, ctx.Barrier(processes)),
+            initargs=(fields, queue, self._barrier, os.getpid()),
         )
         self.broken = False  # a worker died: the pool cannot estimate any more
-        self.pids: list[int] = []  # the workers, once warmed up
+        self._closing = False
+        self._workers: list[multiprocessing.process.BaseProcess] = []
 
     @property
     def processes(self) -> int:
         return len(self.shares)
 
-    def warm_up(self) -> list[tuple[int, list[int], float]]:
-        """Start every worker and warm its estimator up; ``(pid, cpus, milliseconds)`` per worker.
+    def start(self, warm: bool, on_death: Callable[[], None]) -> list[tuple[int, list[int], float | None]]:
+        """Start every worker (and warm its estimator up, when ``warm``), then watch them: ``on_death`` is
+        called (from a watcher thread) as soon as one dies. Returns ``(pid, cpus, warm-up ms or None)`` per
+        worker.
 
         Raises:
-            concurrent.futures.process.BrokenProcessPool: a worker failed to start.
+            ModelUnavailable: a worker failed to start or to warm up (the first failure's reason).
         """
-        futures = [self._pool.submit(_warm_up) for _ in range(self.processes)]
-        try:
-            workers = [f.result() for f in futures]
-        except BrokenProcessPool:
+        from service.core.engine import ModelUnavailable
+
+        futures = [self._pool.submit(_start, warm) for _ in range(self.processes)]
+        concurrent.futures.wait(futures)
+        failures = [f.exception() for f in futures if f.exception() is not None]
+        if failures:
+            self._barrier.abort()
             self.broken = True
-            raise
-        self.pids = [pid for pid, _, _ in workers]
+            # The failing worker's own error, not the others' "the barrier broke" or the pool's "broken".
+            failures.sort(key=lambda e: isinstance(e, (BrokenBarrierError, BrokenProcessPool)))
+            first = failures[0]
+            if isinstance(first, ModelUnavailable):
+                raise first
+            if isinstance(first, BrokenProcessPool):
+                raise ModelUnavailable("an estimator process died while starting (out of memory?)")
+            raise ModelUnavailable(f"an estimator process failed to start: {first}")
+        workers = [f.result() for f in futures]
+        pids = {pid for pid, _, _ in workers}
+        self._workers = [p for p in multiprocessing.active_children() if p.pid in pids]
+        threading.Thread(target=self._watch, args=(on_death,), name="slprnet-watch", daemon=True).start()
         return workers
+
+    def _watch(self, on_death: Callable[[], None]) -> None:
+        multiprocessing.connection.wait([p.sentinel for p in self._workers])
+        if not self._closing:
+            self.broken = True
+            on_death()
 
     def _call(self, fn: Any, *args: Any) -> EstimateResult:
         try:
@@ -221,14 +266,14 @@ class EstimatorProcesses:
         return self._call(_estimate_depth, depth, k, depth_scale, options)
 
     def close(self) -> None:
-        """Stop the workers once the estimates they run have finished (at once, when one has died)."""
-        if not self.broken:
-            self._pool.shutdown(wait=True)
-        else:
-            # Waiting on a pool whose worker died can hang (CPython 3.11's executor joins queues that the
-            # dead worker left half-read): stop what is left of it instead.
+        """Stop the workers once the estimates they run have finished (at once, when one has died).
+        Idempotent."""
+        self._closing = True
+        if self.broken:
+            # What is left of a broken pool is stopped, not waited for: a survivor may sit at the start
+            # barrier or in the middle of a request nobody will read.
             self._pool.shutdown(wait=False, cancel_futures=True)
-            for pid in self.pids:
-                with contextlib.suppress(ProcessLookupError):
-                    os.kill(pid, signal.SIGKILL)
+            for proc in multiprocessing.active_children():  # the pool's workers, and only they
+                proc.kill()
+        self._pool.shutdown(wait=True)
         self._queue.close()

@@ -21,7 +21,12 @@ _OPTIONS: list[tuple[str, str, type, str]] = [
     ("--grpc-host", "grpc_host", str, "gRPC bind address (default 0.0.0.0)"),
     ("--grpc-port", "grpc_port", int, "gRPC port (default 50051; 0 = any free port)"),
     ("--threads", "intra_op_threads", int, "onnxruntime intra-op threads (default: the CPUs available)"),
-    ("--max-concurrent", "max_concurrent", int, "estimates run at once (default: the CPUs available)"),
+    (
+        "--max-concurrent",
+        "max_concurrent",
+        int,
+        "estimates run at once (default: the CPUs available; with --processes, that count)",
+    ),
     ("--max-queue", "max_queue", int, "estimates allowed to wait; beyond that 503 (default 8)"),
     ("--max-points", "max_points", int, "largest cloud (points) or depth image (pixels) (default 2000000)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest HTTP body (default 64 MiB)"),
@@ -64,7 +69,10 @@ def _settings(args: argparse.Namespace) -> Any:
     try:
         return Settings(**overrides)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        # A check across fields has no location: it names its fields in its message.
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
+        )
         raise CliError(f"invalid settings: {problems}") from None
 
 

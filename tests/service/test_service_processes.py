@@ -14,9 +14,25 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from service_testlib import REPO, render_scene, serve_command, server_env, start_server
+from service_testlib import (
+    CX,
+    CY,
+    DEPTH_SCALE,
+    FX,
+    FY,
+    HEIGHT,
+    REPO,
+    WIDTH,
+    grpc_stub,
+    png16_bytes,
+    render_scene,
+    serve_command,
+    server_env,
+    start_server,
+)
 
 from service.core.processes import cpu_shares
+from service.grpc_api.generated import pose_estimation_pb2 as pb
 
 CPUS = sorted(os.sched_getaffinity(0))
 needs_two_cpus = pytest.mark.skipif(len(CPUS) < 2, reason="two estimator processes need two CPUs")
@@ -49,15 +65,29 @@ def estimator_processes(server_pid: int) -> list[int]:
     return sorted(pids)
 
 
-def allowed_cpus(pid: int) -> list[int]:
-    """The CPUs a process may run on, from ``Cpus_allowed_list`` (e.g. ``0-2,4``)."""
-    status = Path(f"/proc/{pid}/status").read_text()
-    spec = re.search(r"^Cpus_allowed_list:\s*(\S+)$", status, re.M).group(1)  # type: ignore[union-attr]
+def allowed_cpus(pid: int, tid: int | None = None) -> list[int]:
+    """The CPUs a process (or one of its threads) may run on, from ``Cpus_allowed_list`` (``0-2,4``)."""
+    path = Path(f"/proc/{pid}/status") if tid is None else Path(f"/proc/{pid}/task/{tid}/status")
+    spec = re.search(r"^Cpus_allowed_list:\s*(\S+)$", path.read_text(), re.M).group(1)  # type: ignore[union-attr]
     cpus: list[int] = []
     for part in spec.split(","):
         low, _, high = part.partition("-")
         cpus += range(int(low), int(high or low) + 1)
     return cpus
+
+
+def thread_cpus(pid: int) -> list[tuple[int, ...]]:
+    """The distinct CPU sets of the threads of a process, sorted."""
+    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    return sorted({tuple(allowed_cpus(pid, tid)) for tid in tids})
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie, left unreaped where PID 1 does not reap, counts as gone)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
 
 
 def cpu_seconds(pid: int) -> float:
@@ -74,27 +104,33 @@ def test_two_pinned_estimator_processes_answer_as_one_process_does(tmp_path, tra
     try:
         workers = estimator_processes(multi.proc.pid)
         assert len(workers) == 2, workers
-        # Each worker on a CPU share of its own (the server's front ends stay unpinned).
+        # Each worker on a CPU share of its own, every thread of it (the server's front ends stay unpinned).
         assert sorted(allowed_cpus(pid) for pid in workers) == cpu_shares(CPUS, 2)
+        for pid in workers:
+            assert thread_cpus(pid) == [tuple(allowed_cpus(pid))], (pid, thread_cpus(pid))
         assert allowed_cpus(multi.proc.pid) == CPUS
         before = {pid: cpu_seconds(pid) for pid in workers}
 
         # Two clients at once: both workers estimate, and the answers are the single process's.
         answers: list[dict] = []
+        failures: list[str] = []
 
         def client() -> None:
             with httpx.Client(timeout=60) as c:
                 for _ in range(4):
                     r = c.post(f"{multi.url}/v1/poses", content=raw, headers=RAW)
-                    assert r.status_code == 200, r.text
-                    answers.append(r.json())
+                    if r.status_code == 200:
+                        answers.append(r.json())
+                    else:
+                        failures.append(r.text)
 
         threads = [threading.Thread(target=client) for _ in range(2)]
         for t in threads:
             t.start()
         for t in threads:
             t.join(120)
-        assert len(answers) == 8
+            assert not t.is_alive(), "a client never got its answers"
+        assert not failures and len(answers) == 8, failures
         for answer in answers:
             got = answer["detections"]
             assert [d["class_name"] for d in got] == [d["class_name"] for d in expected["detections"]]
@@ -104,6 +140,23 @@ def test_two_pinned_estimator_processes_answer_as_one_process_does(tmp_path, tra
             assert set(answer["timing_ms"]) >= {"queue", "inference", "icp", "total"}
         used = {pid: cpu_seconds(pid) - before[pid] for pid in workers}
         assert all(seconds > 0.05 for seconds in used.values()), used
+
+        # A depth image over gRPC takes the same path (back-projected in the worker).
+        channel, stub = grpc_stub(multi.grpc_target)
+        k = pb.Intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, width=WIDTH, height=HEIGHT)
+        reply = stub.EstimatePoses(
+            pb.EstimatePosesRequest(
+                depth=pb.DepthImage(
+                    data=png16_bytes(scene.depth_u16()),
+                    encoding=pb.DEPTH_ENCODING_PNG,
+                    intrinsics=k,
+                    depth_scale=DEPTH_SCALE,
+                )
+            ),
+            timeout=60,
+        )
+        channel.close()
+        assert [d.class_name for d in reply.detections] == [d["class_name"] for d in expected["detections"]]
 
         # The pipeline's bad-input errors cross the process boundary as the precise 422.
         bad = httpx.post(f"{multi.url}/v1/poses?stop_early=true", content=raw, headers=RAW, timeout=60)
@@ -134,47 +187,64 @@ def test_two_pinned_estimator_processes_answer_as_one_process_does(tmp_path, tra
     log = multi.log()
     assert log.count("warmed up in") == 2 and "received SIGTERM: shutting down gracefully" in log
     assert "Traceback" not in log
-    assert not [pid for pid in workers if Path(f"/proc/{pid}").exists()]
+    assert not [pid for pid in workers if alive(pid)]
 
 
 @needs_two_cpus
-def test_a_dead_estimator_process_turns_the_service_not_ready(tmp_path, transport_model) -> None:
-    """A worker killed (the OOM killer, an operator): requests get a 503 that says so, readiness turns
-    false for good, and the server still shuts down cleanly."""
-    scene = render_scene(seed=2, n_objects=3)
-    raw = scene.points.astype("<f4").tobytes()
+def test_a_dead_estimator_process_stops_the_server_with_its_reason(tmp_path, transport_model) -> None:
+    """A worker killed while the service idles (the OOM killer, an operator): the server shuts down by
+    itself with a non-zero exit saying why, for its supervisor to restart it (short of a worker it would
+    otherwise report ready and answer every request with an error)."""
     multi = start_server(transport_model, tmp_path / "killed.log", processes=2)
     try:
-        os.kill(estimator_processes(multi.proc.pid)[0], signal.SIGKILL)
-        time.sleep(0.5)
+        workers = estimator_processes(multi.proc.pid)
+        os.kill(workers[0], signal.SIGKILL)
+        assert multi.proc.wait(30) == 2
+    finally:
+        multi.stop()
+    log = multi.log()
+    assert "an estimator process died: the service is not ready and stops" in log
+    assert "cannot serve: an estimator process died; the service must be restarted" in log
+    assert "Traceback" not in log
+    deadline = time.monotonic() + 10
+    while any(alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [pid for pid in workers if alive(pid)]
+
+
+@needs_two_cpus
+def test_processes_start_without_a_warm_up_too(tmp_path, transport_model) -> None:
+    """``--no-warmup``: the workers are still started (and pinned) before the service reports ready, and
+    the first request is answered."""
+    scene = render_scene(seed=2, n_objects=3)
+    multi = start_server(transport_model, tmp_path / "nowarm.log", processes=2, warmup="false")
+    try:
+        workers = estimator_processes(multi.proc.pid)
+        assert len(workers) == 2 and sorted(allowed_cpus(pid) for pid in workers) == cpu_shares(CPUS, 2)
+        raw = scene.points.astype("<f4").tobytes()
         r = httpx.post(f"{multi.url}/v1/poses", content=raw, headers=RAW, timeout=60)
-        assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
-        assert "an estimator process died; the service must be restarted" in r.json()["detail"]
-        ready = httpx.get(f"{multi.url}/readyz", timeout=5)
-        assert ready.status_code == 503 and "an estimator process died" in ready.json()["detail"]
-        again = httpx.post(f"{multi.url}/v1/poses", content=raw, headers=RAW, timeout=60)
-        assert again.status_code == 503
-        assert "an estimator process died; the service must be restarted" in again.json()["detail"]
+        assert r.status_code == 200 and r.json()["detections"]
         assert multi.stop() == 0
     finally:
         multi.stop()
-    assert "an estimator process died" in multi.log()
+    assert "warmed up" not in multi.log() and "warm-up done" not in multi.log()
 
 
 @needs_two_cpus
 def test_estimator_processes_end_with_a_killed_server(tmp_path, transport_model) -> None:
     """SIGKILL leaves the server no chance to stop its pool: the workers notice and exit on their own."""
     multi = start_server(transport_model, tmp_path / "sigkill.log", processes=2)
-    workers = estimator_processes(multi.proc.pid)
-    assert len(workers) == 2
-    multi.proc.kill()
-    multi.proc.wait(10)
-    deadline = time.monotonic() + 15
-    while (
-        alive := [pid for pid in workers if Path(f"/proc/{pid}").exists()]
-    ) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    assert not alive, f"estimator processes {alive} outlived their server"
+    try:
+        workers = estimator_processes(multi.proc.pid)
+        assert len(workers) == 2
+        multi.proc.kill()
+        multi.proc.wait(10)
+        deadline = time.monotonic() + 15
+        while (left := [pid for pid in workers if alive(pid)]) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not left, f"estimator processes {left} outlived their server"
+    finally:
+        multi.stop()
 
 
 def run_serve(model, *args: str) -> subprocess.CompletedProcess[str]:
@@ -196,13 +266,12 @@ def test_processes_beyond_the_cpus_or_beside_max_concurrent_are_refused(transpor
     if len(CPUS) >= 2:
         both = run_serve(transport_model, "--processes", "2", "--max-concurrent", "1")
         assert both.returncode == 2
-        assert (
-            "max_concurrent 1 with processes 2: each estimator process estimates one request" in both.stderr
-        )
+        assert "invalid settings: settings: Value error, max_concurrent 1 with processes 2" in both.stderr
 
 
 @needs_two_cpus
 def test_processes_with_a_corrupt_model_exit_with_its_reason(tmp_path) -> None:
+    """The server loads the model before it starts any worker: the reason is the one-process one."""
     bad = tmp_path / "corrupt.onnx"
     bad.write_bytes(b"this is not an onnx file" * 50)
     proc = run_serve(bad, "--processes", "2")
