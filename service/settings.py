@@ -65,6 +65,11 @@ class Settings(BaseSettings):
             threads cannot, each request with 1/N of the cores (1, the default: estimates run in this
             process on every core, the lowest latency for one client). At most the CPUs; it is then also
             the count of requests estimated at once (``max_concurrent`` must be left unset or equal).
+        stream_frames_in_flight: frames of one camera stream estimated side by side, at most the
+            requests estimated at once (default: ``processes``, so 1 in one process). A further frame only
+            starts while a worker is idle and replies keep the frames' order, so a stream uses the
+            workers other clients leave idle; each frame then has fewer cores, so it comes back later
+            but more frames come back per second (``benchmarks/service/README.md``).
         log_level: Python logging level name.
         access_log: log one line per HTTP request.
         warmup: run the model once before reporting ready.
@@ -106,6 +111,7 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(default=1, ge=1)
     api_key: SecretStr | None = None
     processes: int = Field(default=1, ge=1, le=256)
+    stream_frames_in_flight: int | None = Field(default=None, ge=1)
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     access_log: bool = True
     warmup: bool = True
@@ -147,7 +153,24 @@ class Settings(BaseSettings):
                 "process estimates one request at a time, so processes is the concurrency; leave "
                 "max_concurrent unset"
             )
+        concurrency = self.concurrency
+        if self.stream_frames_in_flight is not None and self.stream_frames_in_flight > concurrency:
+            raise ValueError(
+                f"stream_frames_in_flight {self.stream_frames_in_flight} exceeds the {concurrency} requests "
+                "estimated at once (processes, or max_concurrent with one process): the extra frames would "
+                "only wait"
+            )
         return self
+
+    @property
+    def concurrency(self) -> int:
+        """Requests estimated at the same time."""
+        return self.processes if self.processes > 1 else self.max_concurrent
+
+    @property
+    def stream_depth(self) -> int:
+        """Frames of one stream estimated side by side (``stream_frames_in_flight`` or ``processes``)."""
+        return self.processes if self.stream_frames_in_flight is None else self.stream_frames_in_flight
 
     @field_validator("default_roi")
     @classmethod

@@ -331,6 +331,11 @@ class InferenceEngine:
         with self._lock:
             return {"running": self._running, "queued": self._pending - self._running}
 
+    def idle_workers(self) -> int:
+        """Workers with nothing to do now (no request running or queued for them)."""
+        with self._lock:
+            return max(self.concurrency - self._pending, 0)
+
     # -- admission ----------------------------------------------------------------------------------
 
     def submit(

@@ -8,12 +8,15 @@ trailer, not ready UNAVAILABLE, a missing / wrong ``x-api-key`` UNAUTHENTICATED.
 
 ``StreamPoses`` reads frames into a per-stream :class:`~service.grpc_api.mailbox.LatestMailbox` while it
 processes the previous one, so under backpressure the newest frame is answered and older waiting frames
-are dropped (counted in every reply). A bad frame gets a reply with an ``error`` and the stream goes on.
+are dropped (counted in every reply). With several estimator processes a stream has up to
+``Settings.stream_frames_in_flight`` frames in flight, a further one only while a worker is idle, and its
+replies keep the frames' order. A bad frame gets a reply with an ``error`` and the stream goes on.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import hmac
 import logging
 import time
@@ -138,6 +141,7 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         start = time.perf_counter()
         stream_id = uuid.uuid4().hex[:12]
         mailbox: LatestMailbox[tuple[int, Any]] = LatestMailbox()
+        depth = self.settings.stream_depth
 
         async def pump() -> None:
             try:
@@ -149,26 +153,61 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             finally:
                 mailbox.close()
 
+        async def answer(index: int, frame: Any) -> Any:
+            reply = pb.StreamPosesResponse(frame_id=frame.frame_id or "camera", frame_index=index)
+            try:
+                reply.result.CopyFrom(await self._estimate(frame, f"{stream_id}-{index}"))
+                self.metrics.stream_frames.labels(outcome="processed").inc()
+            except ServiceError as exc:
+                reply.error.CopyFrom(pb.FrameError(code=exc.grpc_code.value[0], message=exc.detail))
+                self.metrics.stream_frames.labels(outcome="failed").inc()
+            return reply
+
         reader = asyncio.create_task(pump())
+        # Frames being answered, oldest first: replies go out in the frames' order. One frame at a time
+        # unless ``stream_frames_in_flight`` allows more; a further one starts only while a worker is
+        # idle, so a stream never queues behind itself (the latest frame still wins) nor takes a worker
+        # another client is waiting for.
+        in_flight: collections.deque[asyncio.Task[Any]] = collections.deque()
+        taking: asyncio.Task[tuple[int, Any] | None] | None = None
+        ended = False
         code = grpc.StatusCode.OK
         try:
-            while (item := await mailbox.get()) is not None:
-                index, frame = item
-                reply = pb.StreamPosesResponse(frame_id=frame.frame_id or "camera", frame_index=index)
-                try:
-                    reply.result.CopyFrom(await self._estimate(frame, f"{stream_id}-{index}"))
-                    self.metrics.stream_frames.labels(outcome="processed").inc()
-                except ServiceError as exc:
-                    reply.error.CopyFrom(pb.FrameError(code=exc.grpc_code.value[0], message=exc.detail))
-                    self.metrics.stream_frames.labels(outcome="failed").inc()
-                reply.frames_received = mailbox.received
-                reply.frames_dropped = mailbox.dropped
-                yield reply
+            while in_flight or not ended:
+                room = not in_flight or (len(in_flight) < depth and self.engine.idle_workers() > 0)
+                if room and not ended and taking is None:
+                    taking = asyncio.create_task(mailbox.get())
+                waiting: set[asyncio.Future[Any]] = set(in_flight)
+                if taking is not None:
+                    waiting.add(taking)
+                await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
+                if taking is not None and taking.done():
+                    item = taking.result()
+                    taking = None
+                    if item is None:
+                        ended = True
+                    else:
+                        in_flight.append(asyncio.create_task(answer(*item)))
+                elif taking is not None and not (len(in_flight) < depth and self.engine.idle_workers() > 0):
+                    # A frame of ours finished but no worker is free for another one yet: the next
+                    # frame is taken once there is room, so it stays in the mailbox (and may be
+                    # superseded) meanwhile.
+                    taking.cancel()
+                    taking = None
+                while in_flight and in_flight[0].done():
+                    reply = in_flight.popleft().result()
+                    reply.frames_received = mailbox.received
+                    reply.frames_dropped = mailbox.dropped
+                    yield reply
         except asyncio.CancelledError:
             code = grpc.StatusCode.CANCELLED
             raise
         finally:
             reader.cancel()
+            if taking is not None:
+                taking.cancel()
+            for task in in_flight:
+                task.cancel()
             self._record("StreamPoses", code, start)
 
     async def GetModelInfo(self, request: Any, context: Any) -> Any:

@@ -7,7 +7,8 @@ generated (physics drop + rendering, :mod:`slprnet.scenes`) and sent as a 16-bit
    measured by the client, end to end);
 2. throughput over HTTP with 1 and with 4 concurrent clients (requests per second, and their ratio);
 3. streaming: frames offered at ``--stream-fps`` for ``--stream-seconds`` on one ``StreamPoses`` call;
-   reports the frames answered per second and the frames the server dropped (latest frame wins).
+   reports the frames answered per second, the frames the server dropped (latest frame wins) and the
+   median time from sending an answered frame to its reply.
 
 Every request asks for the whole frame, or with ``--max-instances`` / ``--min-score`` / ``--stop-early``
 for what a robot's pick request asks (the next few parts, the search stopping once it has them).
@@ -248,6 +249,8 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
     n_frames = max(1, int(fps * seconds))
     period = 1.0 / fps
 
+    sent: dict[str, float] = {}
+
     def frames() -> Any:
         start = time.perf_counter()
         for i in range(n_frames):
@@ -257,9 +260,11 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
             req = c.pb.EstimatePosesRequest()
             req.CopyFrom(c.request)
             req.frame_id = f"bench-{i}"
+            sent[req.frame_id] = time.perf_counter()
             yield req
 
     answered = errors = 0
+    ages: list[float] = []  # seconds from sending an answered frame to its reply
     last = None
     start = time.perf_counter()
     try:
@@ -267,6 +272,8 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
             last = reply
             if reply.WhichOneof("outcome") == "result":
                 answered += 1
+                if reply.frame_id in sent:
+                    ages.append(time.perf_counter() - sent[reply.frame_id])
             else:
                 errors += 1
     except c.grpc.RpcError:
@@ -279,6 +286,7 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
         "errors": errors,
         "dropped": int(last.frames_dropped) if last is not None else n_frames,
         "answered_fps": answered / wall,
+        "reply_ms_p50": float(np.percentile(ages, 50)) * 1000.0 if ages else None,
         "seconds": wall,
     }
 
@@ -370,5 +378,6 @@ def _bench(args: argparse.Namespace) -> int:
     print(
         f"stream: offered {s['offered_fps']:g} fps, answered {s['answered_fps']:.2f} fps, "
         f"dropped {s['dropped']} of {s['frames']} frames, errors {s['errors']}"
+        + ("" if s["reply_ms_p50"] is None else f", reply p50 {s['reply_ms_p50']:.0f} ms after its frame")
     )
     return 0

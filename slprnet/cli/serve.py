@@ -30,8 +30,14 @@ _OPTIONS: list[tuple[str, str, type, str]] = [
     ("--max-queue", "max_queue", int, "estimates allowed to wait; beyond that 503 (default 8)"),
     ("--max-points", "max_points", int, "largest cloud (points) or depth image (pixels) (default 2000000)"),
     ("--max-body-bytes", "max_body_bytes", int, "largest HTTP body (default 64 MiB)"),
-    ("--request-timeout", "request_timeout_s", float, "seconds a request may wait and run (default 30)"),
+    ("--request-timeout", "request_timeout_s", float, "seconds a request may wait and run (default 120)"),
     ("--processes", "processes", int, "estimator processes, each pinned to a share of the CPUs (default 1)"),
+    (
+        "--stream-frames-in-flight",
+        "stream_frames_in_flight",
+        int,
+        "frames of one camera stream estimated side by side, while workers are idle (default: --processes)",
+    ),
     ("--log-level", "log_level", str, "DEBUG, INFO, WARNING or ERROR (default INFO)"),
 ]
 

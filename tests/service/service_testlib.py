@@ -326,3 +326,32 @@ def grpc_stub(target: str):  # -> PoseEstimationStub
         options=[("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)],
     )
     return channel, pb_grpc.PoseEstimationStub(channel)
+
+
+def paced_stream(stub, frames: list[tuple[float, object]], timeout: float = 120.0) -> list:
+    """The replies of one ``StreamPoses`` call whose frames are sent at the given seconds after its start
+    (``(at_s, EstimatePosesRequest)`` pairs, in order)."""
+
+    def requests() -> Iterator[object]:
+        start = time.monotonic()
+        for at, frame in frames:
+            delay = start + at - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            yield frame
+
+    return list(stub.StreamPoses(requests(), timeout=timeout))
+
+
+def slow_and_fast_frames(points: np.ndarray) -> list[tuple[float, object]]:
+    """A stream's frames for the frames-in-flight tests: a slow frame (ICP and the pose search, seconds
+    here) at 0 s, then two quick ones (no ICP) at 0.3 and 0.6 s, while the first is still running."""
+    from service.grpc_api.generated import pose_estimation_pb2 as pb
+
+    data = np.ascontiguousarray(points, dtype="<f4").tobytes()
+
+    def frame(name: str, icp: bool) -> object:
+        cloud = pb.PointCloud(data=data, point_count=len(points))
+        return pb.EstimatePosesRequest(cloud=cloud, frame_id=name, options=pb.EstimateOptions(icp=icp))
+
+    return [(0.0, frame("slow", True)), (0.3, frame("quick1", False)), (0.6, frame("quick2", False))]

@@ -22,9 +22,11 @@ from service_testlib import (
     WIDTH,
     grpc_stub,
     npy_bytes,
+    paced_stream,
     png16_bytes,
     render_scene,
     running_server,
+    slow_and_fast_frames,
 )
 
 from service.grpc_api.generated import pose_estimation_pb2 as pb
@@ -301,6 +303,16 @@ def test_stream_lock_step_answers_every_frame(stub) -> None:
     good = [r for i, r in enumerate(got) if i != 10]
     assert all(r.WhichOneof("outcome") == "result" for r in good)
     assert len({tuple(detections(r.result)) for r in good}) == 1  # the same frame, the same answer
+
+
+def test_stream_of_one_process_estimates_one_frame_at_a_time(stub) -> None:
+    """One estimator process (the default): a stream's next frame waits for the one being estimated, so of
+    two frames arriving meanwhile the older is dropped (``stream_frames_in_flight`` defaults to 1 here;
+    ``test_service_processes`` has the two-process stream)."""
+    got = paced_stream(stub, slow_and_fast_frames(SCENE.points))
+    assert [r.frame_id for r in got] == ["slow", "quick2"] and [r.frame_index for r in got] == [0, 2]
+    assert got[-1].frames_received == 3 and got[-1].frames_dropped == 1
+    assert all(r.WhichOneof("outcome") == "result" for r in got)
 
 
 def test_stream_backpressure_latest_frame_wins(stub) -> None:

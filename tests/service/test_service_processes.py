@@ -24,10 +24,12 @@ from service_testlib import (
     REPO,
     WIDTH,
     grpc_stub,
+    paced_stream,
     png16_bytes,
     render_scene,
     serve_command,
     server_env,
+    slow_and_fast_frames,
     start_server,
 )
 
@@ -231,6 +233,28 @@ def test_processes_start_without_a_warm_up_too(tmp_path, transport_model) -> Non
 
 
 @needs_two_cpus
+def test_a_stream_estimates_a_frame_on_the_idle_process(tmp_path, transport_model) -> None:
+    """Two processes: while one estimates a slow frame, the stream's next frame goes to the idle one at
+    once (a third arriving meanwhile waits for a free slot instead of replacing it), and the replies keep
+    the frames' order though the quick frame finished first."""
+    scene = render_scene(seed=2, n_objects=3)
+    multi = start_server(transport_model, tmp_path / "stream.log", processes=2)
+    try:
+        channel, stub = grpc_stub(multi.grpc_target)
+        got = paced_stream(stub, slow_and_fast_frames(scene.points))
+        channel.close()
+        assert [r.frame_id for r in got] == ["slow", "quick1", "quick2"]
+        assert [r.frame_index for r in got] == [0, 1, 2]
+        assert got[-1].frames_received == 3 and got[-1].frames_dropped == 0
+        assert all(r.WhichOneof("outcome") == "result" and r.result.detections for r in got)
+        assert got[0].result.timing_ms.icp > 100 * max(got[1].result.timing_ms.icp, 1.0)  # ms
+        metrics = httpx.get(f"{multi.url}/metrics", timeout=5).text
+        assert 'slprnet_stream_frames_total{outcome="processed"} 3.0' in metrics
+    finally:
+        multi.stop()
+
+
+@needs_two_cpus
 def test_estimator_processes_end_with_a_killed_server(tmp_path, transport_model) -> None:
     """SIGKILL leaves the server no chance to stop its pool: the workers notice and exit on their own."""
     multi = start_server(transport_model, tmp_path / "sigkill.log", processes=2)
@@ -267,6 +291,14 @@ def test_processes_beyond_the_cpus_or_beside_max_concurrent_are_refused(transpor
         both = run_serve(transport_model, "--processes", "2", "--max-concurrent", "1")
         assert both.returncode == 2
         assert "invalid settings: settings: Value error, max_concurrent 1 with processes 2" in both.stderr
+        deep = run_serve(transport_model, "--processes", "2", "--stream-frames-in-flight", "3")
+        assert deep.returncode == 2 and "Traceback" not in deep.stderr
+        assert (
+            "invalid settings: settings: Value error, stream_frames_in_flight 3 exceeds the 2 requests "
+            "estimated at once" in deep.stderr
+        )
+    shallow = run_serve(transport_model, "--stream-frames-in-flight", "0")
+    assert shallow.returncode == 2 and "invalid settings: stream_frames_in_flight" in shallow.stderr
 
 
 @needs_two_cpus
