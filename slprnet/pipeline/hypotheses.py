@@ -28,7 +28,7 @@ score thresholds act on.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -40,7 +40,7 @@ from slprnet.geometry.symmetry import Symmetry
 from slprnet.pipeline.refine import (
     ModelSurface,
     SceneCloud,
-    facing_mask,
+    facing_masks,
     point_cloud,
     refine_pose,
     scene_target,
@@ -195,11 +195,29 @@ def depth_support(rays: RayIndex, model_points_camera: np.ndarray, tolerance_m: 
     Returns:
         :class:`DepthSupport` counts.
     """
-    pts = np.asarray(model_points_camera, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"model_points_camera must have shape (S, 3), got {pts.shape}")
-    if len(pts) == 0 or len(rays) == 0:
-        return DepthSupport(0, 0, 0, len(pts))
+    return depth_supports(rays, [model_points_camera], tolerance_m)[0]
+
+
+def depth_supports(
+    rays: RayIndex, model_points_camera: Sequence[np.ndarray], tolerance_m: float
+) -> list[DepthSupport]:
+    """:func:`depth_support` of several poses' samples, with one query of the scene's rays for all.
+
+    Args:
+        rays: the scene near the instance.
+        model_points_camera: per pose, ``(S_i, 3)`` camera-facing model samples, camera frame.
+        tolerance_m: as for :func:`depth_support`.
+
+    Returns:
+        One :class:`DepthSupport` per pose, in order.
+    """
+    for pts in model_points_camera:
+        if np.ndim(pts) != 2 or np.shape(pts)[1] != 3:
+            raise ValueError(f"model_points_camera must have shape (S, 3), got {np.shape(pts)}")
+    sizes = np.array([len(pts) for pts in model_points_camera], dtype=np.int64)
+    if len(rays) == 0 or sizes.sum() == 0:
+        return [DepthSupport(0, 0, 0, int(n)) for n in sizes]
+    pts = np.concatenate([np.asarray(p, dtype=np.float64) for p in model_points_camera])
     rng = np.linalg.norm(pts, axis=1)
     # The few nearest rays, not the nearest one: along a silhouette the nearest ray may pass the part and
     # hit the floor behind, which would read as a violation of an exactly placed pose.
@@ -212,13 +230,23 @@ def depth_support(rays: RayIndex, model_points_camera: np.ndarray, tolerance_m: 
     with np.errstate(invalid="ignore"):
         match = (np.abs(diff) <= tolerance_m).any(axis=1)
         nearer = (diff < -tolerance_m).any(axis=1)
-    inliers = int(np.count_nonzero(match))
-    occluded = int(np.count_nonzero(seen & ~match & nearer))
-    violations = int(np.count_nonzero(seen & ~match & ~nearer))
-    return DepthSupport(inliers, occluded, violations, int(np.count_nonzero(~seen)))
+    pose = np.repeat(np.arange(len(sizes)), sizes)
+
+    def count(flags: np.ndarray) -> np.ndarray:
+        return np.bincount(pose[flags], minlength=len(sizes))
+
+    inliers = count(match)
+    occluded = count(seen & ~match & nearer)
+    violations = count(seen & ~match & ~nearer)
+    unseen = count(~seen)
+    return [
+        DepthSupport(int(a), int(b), int(c), int(d))
+        for a, b, c, d in zip(inliers, occluded, violations, unseen, strict=True)
+    ]
 
 
-# Which of the search's model samples (S,) a camera at the origin sees under a pose (R (3, 3), t (3,)).
+# Which of the search's model samples (S,) a camera at the origin sees under each of H poses
+# (R (H, 3, 3), t (H, 3)): (H, S) bool.
 VisibleSamples = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -252,11 +280,14 @@ def _icp_round(
     if seen is None:
 
         def seen(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-            return facing_mask(model_points, model_normals, R, t)
+            return facing_masks(model_points, model_normals, R, t)
 
-    results: list[SearchResult] = []
-    for R0, t0 in poses:
-        mask = seen(R0, t0)
+    if not poses:
+        return []
+    # What the camera sees is judged for all poses of the round at once, before and after ICP.
+    masks = seen(np.stack([R for R, _ in poses]), np.stack([t for _, t in poses]))
+    fitted: list[tuple[np.ndarray, np.ndarray]] = []
+    for (R0, t0), mask in zip(poses, masks, strict=True):
         if np.count_nonzero(mask) < 10:
             continue
         T0 = np.eye(4)
@@ -269,11 +300,18 @@ def _icp_round(
         R, t = T[:3, :3], T[:3, 3]
         if not np.all(np.isfinite(T)) or np.linalg.norm(t - t_ref) > max_shift_m:
             continue
-        facing = model_points[seen(R, t)]
-        support = depth_support(rays, facing @ R.T + t, tolerance_m)
-        results.append(
-            SearchResult(R.copy(), t.copy(), support.score(violation_weight, len(model_points)), support)
-        )
+        fitted.append((R.copy(), t.copy()))
+    if not fitted:
+        return []
+    Rs, ts = np.stack([R for R, _ in fitted]), np.stack([t for _, t in fitted])
+    facing = seen(Rs, ts)
+    supports = depth_supports(
+        rays, [model_points[m] @ R.T + t for m, R, t in zip(facing, Rs, ts, strict=True)], tolerance_m
+    )
+    results = [
+        SearchResult(R, t, support.score(violation_weight, len(model_points)), support)
+        for (R, t), support in zip(fitted, supports, strict=True)
+    ]
     results.sort(key=lambda r: r.score, reverse=True)
     return results
 
@@ -317,8 +355,8 @@ def search_pose(
         violation_weight: weight of a violation against an inlier in the score.
         start_centres: optional ``(H, 3)`` centre of each start (default: all at ``t0``); the
             neighbourhood poses must stay in is still ``t0``'s.
-        seen: which of ``model_points`` the camera sees under a pose, for ICP's source and the depth
-            test (default: the camera-facing ones, by their normals).
+        seen: which of ``model_points`` the camera sees under each of a batch of poses, for ICP's source
+            and the depth test (default: the camera-facing ones, by their normals).
         convergence: ICP stops early once an iteration changes its fitness by less than this and its
             inlier RMSE by less than this many metres (Open3D's ``relative_fitness`` / ``relative_rmse``).
 
@@ -432,7 +470,7 @@ def search_instance(
     if config.search_self_occlusion:
 
         def seen(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-            return surface.visible(R, t, config.facing_cos, step=step)
+            return surface.visible_many(R, t, config.facing_cos, step=step)
 
     candidates = search_pose(
         target,

@@ -136,18 +136,39 @@ class ModelSurface:
         Returns:
             (ceil(S / step),) bool.
         """
+        R, t = np.asarray(R), np.asarray(t)
+        if R.shape != (3, 3) or t.shape != (3,):
+            raise ValueError(f"R must have shape (3, 3) and t (3,), got {R.shape} and {t.shape}")
+        return self.visible_many(R[None], t[None], cos_min, tol_m, step)[0]
+
+    def visible_many(
+        self, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0, tol_m: float = 5e-4, step: int = 1
+    ) -> np.ndarray:
+        """:meth:`visible` of H poses at once, with one batch of rays for all of them.
+
+        Why batched: the pose search judges dozens of poses of one part per round, and one call per pose
+        spent more time in Python than in the ray casting.
+
+        Args:
+            R: (H, 3, 3), t: (H, 3) poses ``T_camera_object``.
+            cos_min, tol_m, step: as for :meth:`visible`.
+
+        Returns:
+            (H, ceil(S / step)) bool.
+        """
         if int(step) != step or step < 1:
             raise ValueError(f"step must be a positive integer, got {step!r}")
         points = self.points[:: int(step)]
-        mask = facing_mask(points, self.normals[:: int(step)], R, t, cos_min)
-        if self._mesh is None or not np.any(mask):
-            return mask
-        # Cast from the camera centre, expressed in the object frame, towards each facing sample. The
-        # direction is unnormalised, so the hit parameter is 1 exactly at the sample.
-        camera = -np.asarray(R).T @ np.asarray(t)
-        targets = points[mask]
-        dirs = targets - camera
-        rays = np.concatenate([np.broadcast_to(camera, dirs.shape), dirs], axis=1).astype(np.float32)
+        masks = facing_masks(points, self.normals[:: int(step)], R, t, cos_min)
+        if self._mesh is None or not np.any(masks):
+            return masks
+        # Cast from the camera centre, expressed in the object frame (-R^T t), towards each facing
+        # sample. The direction is unnormalised, so the hit parameter is 1 exactly at the sample.
+        cameras = -np.einsum("hji,hj->hi", np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64))
+        pose, sample = np.nonzero(masks)
+        origins = cameras[pose]
+        dirs = points[sample] - origins
+        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         with self._lock:
             if self._raycaster is None:
                 # Kept alive beside the scene: from_numpy shares memory rather than copying.
@@ -159,9 +180,9 @@ class ModelSurface:
                 scene.add_triangles(*(o3d.core.Tensor.from_numpy(a) for a in self._mesh_arrays))
                 self._raycaster = scene
             t_hit = self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=1)["t_hit"].numpy()
-        unoccluded = t_hit >= 1.0 - tol_m / np.linalg.norm(dirs, axis=1)
-        mask[np.flatnonzero(mask)[~unoccluded]] = False
-        return mask
+        hidden = t_hit < 1.0 - tol_m / np.linalg.norm(dirs, axis=1)
+        masks[pose[hidden], sample[hidden]] = False
+        return masks
 
 
 def sample_model_surface(mesh: trimesh.Trimesh, n_points: int, seed: int = 0) -> ModelSurface:
@@ -224,16 +245,27 @@ class SceneCloud:
         return self.points[np.asarray(idx, dtype=np.int64)]
 
 
-def facing_mask(
+def facing_masks(
     points: np.ndarray, normals: np.ndarray, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0
 ) -> np.ndarray:
     """Which object-frame samples ``points`` (S, 3) with unit ``normals`` (S, 3) face a camera at the
-    origin under ``(R (3, 3), t (3,))``: cosine between normal and direction to the camera above
-    ``cos_min``. Returns (S,) bool."""
-    p_cam = points @ R.T + t
-    n_cam = normals @ R.T
-    to_camera = -p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
-    return np.sum(n_cam * to_camera, axis=1) > cos_min
+    origin under each of H poses ``(R (H, 3, 3), t (H, 3))``: cosine between normal and direction to the
+    camera above ``cos_min``. Returns (H, S) bool."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    if R.ndim != 3 or R.shape[1:] != (3, 3) or t.shape != (len(R), 3):
+        raise ValueError(f"R must have shape (H, 3, 3) and t (H, 3), got {R.shape} and {t.shape}")
+    p_cam = np.einsum("hij,sj->hsi", R, points) + t[:, None]
+    n_cam = np.einsum("hij,sj->hsi", R, normals)
+    # cos = n . (-p / |p|), without dividing every vector.
+    return -np.sum(n_cam * p_cam, axis=2) > cos_min * np.linalg.norm(p_cam, axis=2)
+
+
+def facing_mask(
+    points: np.ndarray, normals: np.ndarray, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0
+) -> np.ndarray:
+    """:func:`facing_masks` of one pose ``(R (3, 3), t (3,))``. Returns (S,) bool."""
+    return facing_masks(points, normals, np.asarray(R)[None], np.asarray(t)[None], cos_min)[0]
 
 
 def camera_facing(surface: ModelSurface, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0) -> np.ndarray:

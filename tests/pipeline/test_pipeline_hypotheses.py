@@ -13,13 +13,21 @@ from slprnet.pipeline.hypotheses import (
     DepthSupport,
     RayIndex,
     depth_support,
+    depth_supports,
     fibonacci_directions,
     offset_centres,
     search_and_refine,
     search_pose,
     start_rotations,
 )
-from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, camera_facing, refine_pose
+from slprnet.pipeline.refine import (
+    ModelSurface,
+    SceneCloud,
+    SurfaceCache,
+    camera_facing,
+    facing_masks,
+    refine_pose,
+)
 from slprnet.pipeline.types import IcpConfig
 
 # The pose of the part in the single-part views below.
@@ -176,6 +184,36 @@ def test_visible_judges_every_step_th_sample_like_the_full_mask(catalog) -> None
     assert np.count_nonzero(full) < 0.95 * np.count_nonzero(facing)
     with pytest.raises(ValueError, match="step must be a positive integer, got 0"):
         mug.visible(R, t, step=0)
+
+
+def test_batched_visibility_and_depth_test_equal_one_pose_at_a_time(catalog) -> None:
+    """What the search judges a round's poses with at once (``visible_many``, ``depth_supports``) is
+    exactly what one call per pose gives, samples hidden by the model itself included."""
+    mug = SurfaceCache(2000).get(catalog.get("mug"))
+    rotations = start_rotations(Symmetry.none(), 24)
+    centres = np.array([0.0, 0.02, 0.5]) + np.random.default_rng(0).normal(0.0, 0.02, (24, 3))
+    for step in (1, 4):
+        masks = mug.visible_many(rotations, centres, 0.1, step=step)
+        assert masks.shape == (24, len(mug.points[::step]))
+        for R, t, mask in zip(rotations, centres, masks, strict=True):
+            np.testing.assert_array_equal(mug.visible(R, t, 0.1, step=step), mask)
+    assert (
+        np.count_nonzero(masks, axis=1)
+        < np.count_nonzero(facing_masks(mug.points[::4], mug.normals[::4], rotations, centres, 0.1), axis=1)
+    ).any()
+    scene = mug.points[mug.visible(rotations[0], centres[0])] @ rotations[0].T + centres[0]
+    rays = RayIndex(scene)
+    views = [mug.points[mug.visible(R, t)] @ R.T + t for R, t in zip(rotations[:6], centres[:6], strict=True)]
+    views.append(np.zeros((0, 3)))
+    batched = depth_supports(rays, views, 0.002)
+    assert batched == [depth_support(rays, v, 0.002) for v in views]
+    assert batched[0].inliers > 0.9 * len(views[0]) and batched[-1] == DepthSupport(0, 0, 0, 0)
+    with pytest.raises(ValueError, match=r"R must have shape \(H, 3, 3\) and t \(H, 3\), got \(3, 3\)"):
+        facing_masks(mug.points, mug.normals, rotations[0], centres[0])
+    with pytest.raises(ValueError, match=r"R must have shape \(3, 3\) and t \(3,\), got \(1, 3, 3\)"):
+        mug.visible(rotations[:1], centres[0])
+    with pytest.raises(ValueError, match=r"model_points_camera must have shape \(S, 3\), got \(4, 2\)"):
+        depth_supports(rays, [views[0], np.zeros((4, 2))], 0.002)
 
 
 def test_search_self_occlusion_judges_the_samples_the_camera_sees(catalog) -> None:
