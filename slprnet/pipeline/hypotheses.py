@@ -30,6 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import open3d as o3d
@@ -232,8 +233,8 @@ def depth_supports(
         nearer = (diff < -tolerance_m).any(axis=1)
     pose = np.repeat(np.arange(len(sizes)), sizes)
 
-    def count(flags: np.ndarray) -> np.ndarray:
-        return np.bincount(pose[flags], minlength=len(sizes))
+    def count(flags: Any) -> np.ndarray:
+        return np.bincount(pose[np.asarray(flags, dtype=bool)], minlength=len(sizes))
 
     inliers = count(match)
     occluded = count(seen & ~match & nearer)
