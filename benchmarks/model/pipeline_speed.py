@@ -1,4 +1,4 @@
-"""Three speed facts the pipeline's design rests on, measured side by side in one run:
+"""Four speed facts the pipeline's design rests on, measured side by side in one run:
 ``python benchmarks/model/pipeline_speed.py``.
 
 1. Mean shift of network votes: scikit-learn's ``MeanShift`` (one Python loop per seed) against the
@@ -11,6 +11,11 @@
    time above the wall time means each call already runs on several cores (Open3D's own thread pool,
    which ``OMP_NUM_THREADS`` does not limit), so side-by-side calls, threads or requests, have little
    left to use. Run it again under ``taskset -c 0`` to see what one core takes.
+4. Judging one round of the pose search (what the camera sees of each of 79 poses of a bracket, with the
+   model's self-occlusion, and the depth test of each against a rendered view): one call per pose
+   (:meth:`~slprnet.pipeline.refine.ModelSurface.visible`, :func:`~slprnet.pipeline.hypotheses.depth_support`)
+   against one call for all (``visible_many``, ``depth_supports``, what the search uses); the counts are
+   checked equal.
 
 Prints medians over ``--repeats`` runs.
 """
@@ -26,8 +31,12 @@ import open3d as o3d
 from sklearn.cluster import MeanShift
 from sklearn.metrics import adjusted_rand_score
 
+from slprnet.geometry.rotations import super_fibonacci_rotations
+from slprnet.objects.catalog import load_catalog
+from slprnet.pipeline.hypotheses import RayIndex, depth_support, depth_supports
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import cluster_centres
+from slprnet.pipeline.refine import SurfaceCache
 
 REG = o3d.pipelines.registration
 
@@ -60,6 +69,36 @@ def gicp_batch(_: int) -> None:
         REG.registration_generalized_icp(
             source, target, 0.01, np.eye(4), REG.TransformationEstimationForGeneralizedICP(), criteria
         )
+
+
+def search_round_judging(repeats: int) -> tuple[float, float]:
+    """Median seconds to judge 79 poses one call per pose and in one batch (fact 4)."""
+    surface = SurfaceCache(2000).get(load_catalog().get("bracket"))
+    rng = np.random.default_rng(2)
+    rotations = super_fibonacci_rotations(79)
+    centres = np.array([0.0, 0.0, 0.6]) + rng.normal(0.0, 0.01, (79, 3))
+    step = 5  # the search's 400 of 2000 samples
+    samples = surface.points[::step]
+    scene = samples[surface.visible(rotations[0], centres[0], step=step)] @ rotations[0].T + centres[0]
+    rays = RayIndex(scene + rng.normal(0.0, 5e-4, scene.shape))
+
+    def one_by_one() -> list:
+        return [
+            depth_support(rays, samples[surface.visible(R, t, 0.1, step=step)] @ R.T + t, 0.002)
+            for R, t in zip(rotations, centres, strict=True)
+        ]
+
+    def batched() -> list:
+        masks = surface.visible_many(rotations, centres, 0.1, step=step)
+        views = [samples[m] @ R.T + t for m, R, t in zip(masks, rotations, centres, strict=True)]
+        return depth_supports(rays, views, 0.002)
+
+    if one_by_one() != batched():
+        raise SystemExit("the batched judging differs from one pose at a time")
+    return (
+        statistics.median(timed(one_by_one) for _ in range(repeats)),
+        statistics.median(timed(batched) for _ in range(repeats)),
+    )
 
 
 def cpu_and_wall(fn) -> tuple[float, float]:  # type: ignore[no-untyped-def]
@@ -105,6 +144,11 @@ def main() -> None:
     print(
         f"Open3D generalized ICP, 8 x 10: serial {wall:.2f} s wall, {cpu:.2f} s CPU ({cpu / wall:.1f} cores "
         f"busy); 2 threads {statistics.median(threaded):.2f} s (x{wall / statistics.median(threaded):.2f})"
+    )
+    a, b = search_round_judging(max(args.repeats, 20))
+    print(
+        f"judging a search round, 79 poses: one call per pose {a * 1e3:.1f} ms, batched {b * 1e3:.1f} ms "
+        f"(x{a / b:.1f}), the same counts"
     )
 
 
