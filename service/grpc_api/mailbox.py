@@ -46,6 +46,27 @@ class LatestMailbox(Generic[T]):
         self._closed = True
         self._changed.set()
 
+    async def wait_ready(self) -> bool:
+        """Wait until an item waits (True) or the mailbox is closed and empty (False), taking nothing:
+        the caller decides whether to take it (:meth:`take`) once it is there."""
+        while not self._full:
+            if self._closed:
+                return False
+            self._changed.clear()
+            await self._changed.wait()
+        return True
+
+    def take(self) -> T:
+        """The waiting item, at once.
+
+        Raises:
+            LookupError: no item waits.
+        """
+        if not self._full:
+            raise LookupError("no item waits in the mailbox")
+        item, self._item, self._full = self._item, None, False
+        return item  # type: ignore[return-value]
+
     async def get(self) -> T | None:
         """The waiting item (waiting for one if needed), or None when closed and empty."""
         while not self._full:

@@ -87,8 +87,14 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             trailer = (("retry-after", str(exc.retry_after_s)),)
         await context.abort(exc.grpc_code, exc.detail, trailing_metadata=trailer)
 
-    async def _estimate(self, request: Any, request_id: str) -> Any:
-        """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse``; raises :class:`ServiceError`."""
+    async def _estimate(
+        self, request: Any, request_id: str, on_submit: Callable[[], None] | None = None
+    ) -> Any:
+        """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse``; raises :class:`ServiceError`.
+
+        ``on_submit`` is called in the same step as the estimate is handed to the engine (after decoding),
+        so a caller counting its requests not yet in the engine never sees one in neither place.
+        """
         engine = self.engine
         if not engine.ready:
             raise NotReady(engine.not_ready_reason, retry_after_s=self.settings.retry_after_s)
@@ -102,6 +108,8 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
                 decoding.decode_raw_cloud, cloud.data, max_points, cloud.point_count
             )
             decode_ms = (time.perf_counter() - start) * 1000.0
+            if on_submit is not None:
+                on_submit()
             result = await engine.estimate_cloud_async(points, options, decode_ms=decode_ms)
         elif which == "depth":
             depth = request.depth
@@ -118,6 +126,8 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             )
             decode_ms = (time.perf_counter() - start) * 1000.0
             intrinsics = Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
+            if on_submit is not None:
+                on_submit()
             result = await engine.estimate_depth_async(
                 image, intrinsics, depth.depth_scale, options, decode_ms=decode_ms
             )
@@ -153,47 +163,83 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             finally:
                 mailbox.close()
 
+        # Frames of this stream taken from the mailbox and not yet handed to the engine (decoding): the
+        # engine does not count them among its busy workers yet.
+        starting = 0
+
         async def answer(index: int, frame: Any) -> Any:
+            nonlocal starting
+            submitted = False
+
+            def on_submit() -> None:
+                nonlocal starting, submitted
+                starting -= 1
+                submitted = True
+
             reply = pb.StreamPosesResponse(frame_id=frame.frame_id or "camera", frame_index=index)
             try:
-                reply.result.CopyFrom(await self._estimate(frame, f"{stream_id}-{index}"))
+                reply.result.CopyFrom(await self._estimate(frame, f"{stream_id}-{index}", on_submit))
                 self.metrics.stream_frames.labels(outcome="processed").inc()
             except ServiceError as exc:
                 reply.error.CopyFrom(pb.FrameError(code=exc.grpc_code.value[0], message=exc.detail))
                 self.metrics.stream_frames.labels(outcome="failed").inc()
+            finally:
+                if not submitted:
+                    starting -= 1
             return reply
+
+        def room() -> bool:
+            """Whether the waiting frame may start now: always when none of ours is in flight (it then
+            queues like any request), otherwise only below ``depth`` and onto a worker that is idle."""
+            if not in_flight:
+                return True
+            return len(in_flight) < depth and self.engine.idle_workers() - starting > 0
+
+        def retrieve(task: asyncio.Task[Any]) -> None:
+            # A frame's unexpected error ends the stream when its turn comes; one cancelled behind it is
+            # still read here, so that asyncio does not report it as never retrieved.
+            if not task.cancelled():
+                task.exception()
 
         reader = asyncio.create_task(pump())
         # Frames being answered, oldest first: replies go out in the frames' order. One frame at a time
         # unless ``stream_frames_in_flight`` allows more; a further one starts only while a worker is
         # idle, so a stream never queues behind itself (the latest frame still wins) nor takes a worker
-        # another client is waiting for.
+        # another client is waiting for. A finished frame waiting for an older one still counts against
+        # ``depth``, which bounds the replies held back.
         in_flight: collections.deque[asyncio.Task[Any]] = collections.deque()
-        taking: asyncio.Task[tuple[int, Any] | None] | None = None
+        ready: asyncio.Task[bool] | None = None  # waits for a frame in the mailbox, taking none
+        blocked = False  # a frame waits with no worker free: look again once one of ours finishes
         ended = False
         code = grpc.StatusCode.OK
         try:
             while in_flight or not ended:
-                room = not in_flight or (len(in_flight) < depth and self.engine.idle_workers() > 0)
-                if room and not ended and taking is None:
-                    taking = asyncio.create_task(mailbox.get())
-                waiting: set[asyncio.Future[Any]] = set(in_flight)
-                if taking is not None:
-                    waiting.add(taking)
+                if not (ended or blocked) and ready is None and (not in_flight or len(in_flight) < depth):
+                    ready = asyncio.create_task(mailbox.wait_ready())
+                # Only the frames still running: a finished one behind the oldest would end every wait at
+                # once and spin this loop until the oldest finishes.
+                waiting: set[asyncio.Future[Any]] = {task for task in in_flight if not task.done()}
+                if ready is not None:
+                    waiting.add(ready)
                 await asyncio.wait(waiting, return_when=asyncio.FIRST_COMPLETED)
-                if taking is not None and taking.done():
-                    item = taking.result()
-                    taking = None
-                    if item is None:
+                blocked = False
+                if ready is not None and ready.done():
+                    if not ready.result():
                         ended = True
+                        ready = None
+                    elif room():
+                        # Checked and taken in one step, when the frame is there: no worker can have been
+                        # taken in between.
+                        ready = None
+                        index, frame = mailbox.take()
+                        starting += 1
+                        task = asyncio.create_task(answer(index, frame))
+                        task.add_done_callback(retrieve)
+                        in_flight.append(task)
                     else:
-                        in_flight.append(asyncio.create_task(answer(*item)))
-                elif taking is not None and not (len(in_flight) < depth and self.engine.idle_workers() > 0):
-                    # A frame of ours finished but no worker is free for another one yet: the next
-                    # frame is taken once there is room, so it stays in the mailbox (and may be
-                    # superseded) meanwhile.
-                    taking.cancel()
-                    taking = None
+                        # A frame waits but no worker is free for it: it stays in the mailbox (a newer one
+                        # may replace it) until one of ours finishes.
+                        ready, blocked = None, True
                 while in_flight and in_flight[0].done():
                     reply = in_flight.popleft().result()
                     reply.frames_received = mailbox.received
@@ -204,8 +250,8 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             raise
         finally:
             reader.cancel()
-            if taking is not None:
-                taking.cancel()
+            if ready is not None:
+                ready.cancel()
             for task in in_flight:
                 task.cancel()
             self._record("StreamPoses", code, start)

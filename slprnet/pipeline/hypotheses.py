@@ -287,6 +287,11 @@ def _icp_round(
         return []
     # What the camera sees is judged for all poses of the round at once, before and after ICP.
     masks = seen(np.stack([R for R, _ in poses]), np.stack([t for _, t in poses]))
+    if np.shape(masks) != (len(poses), len(model_points)):
+        raise ValueError(
+            f"seen must map (H, 3, 3) rotations and (H, 3) centres to (H, S) = ({len(poses)}, "
+            f"{len(model_points)}) masks, got {np.shape(masks)}"
+        )
     fitted: list[tuple[np.ndarray, np.ndarray]] = []
     for (R0, t0), mask in zip(poses, masks, strict=True):
         if np.count_nonzero(mask) < 10:

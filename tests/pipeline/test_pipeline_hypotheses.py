@@ -208,6 +208,32 @@ def test_batched_visibility_and_depth_test_equal_one_pose_at_a_time(catalog) -> 
     batched = depth_supports(rays, views, 0.002)
     assert batched == [depth_support(rays, v, 0.002) for v in views]
     assert batched[0].inliers > 0.9 * len(views[0]) and batched[-1] == DepthSupport(0, 0, 0, 0)
+    # Against independent one-pose formulas: the normalised facing cosine, and a brute-force search of
+    # the scene rays near each sample's ray (the nearest 4 within the chord limit).
+    facing = facing_masks(mug.points, mug.normals, rotations, centres, 0.1)
+    for R, t, mask in zip(rotations, centres, facing, strict=True):
+        p, n = mug.points @ R.T + t, mug.normals @ R.T
+        np.testing.assert_array_equal(mask, np.sum(n * -p / np.linalg.norm(p, axis=1)[:, None], axis=1) > 0.1)
+    dirs = scene / np.linalg.norm(scene, axis=1)[:, None]
+    for view, support in zip(views, batched, strict=True):
+        if not len(view):
+            continue
+        rng = np.linalg.norm(view, axis=1)
+        chords = np.linalg.norm((view / rng[:, None])[:, None] - dirs[None], axis=2)
+        near = np.argsort(chords, axis=1)[:, :4]
+        ok = np.take_along_axis(chords, near, axis=1) <= rays.max_chord
+        diff = np.where(ok, np.linalg.norm(scene, axis=1)[near] - rng[:, None], np.nan)
+        with np.errstate(invalid="ignore"):
+            match = (np.abs(diff) <= 0.002).any(axis=1)
+            nearer = (diff < -0.002).any(axis=1)
+        seen = ok.any(axis=1)
+        expected = (
+            match.sum(),
+            (seen & ~match & nearer).sum(),
+            (seen & ~match & ~nearer).sum(),
+            (~seen).sum(),
+        )
+        assert (support.inliers, support.occluded, support.violations, support.unseen) == expected
     with pytest.raises(ValueError, match=r"R must have shape \(H, 3, 3\) and t \(H, 3\), got \(3, 3\)"):
         facing_masks(mug.points, mug.normals, rotations[0], centres[0])
     with pytest.raises(ValueError, match=r"R must have shape \(3, 3\) and t \(3,\), got \(1, 3, 3\)"):

@@ -328,24 +328,42 @@ def grpc_stub(target: str):  # -> PoseEstimationStub
     return channel, pb_grpc.PoseEstimationStub(channel)
 
 
-def paced_stream(stub, frames: list[tuple[float, object]], timeout: float = 120.0) -> list:
-    """The replies of one ``StreamPoses`` call whose frames are sent at the given seconds after its start
-    (``(at_s, EstimatePosesRequest)`` pairs, in order)."""
+def metric(url: str, sample: str) -> float:
+    """The value of one sample of a server's ``/metrics`` (e.g. ``slprnet_inflight_requests``), 0 when
+    absent."""
+    for line in httpx.get(f"{url}/metrics", timeout=5).text.splitlines():
+        name, _, value = line.rpartition(" ")
+        if name == sample:
+            return float(value)
+    return 0.0
+
+
+def wait_for(condition, what: str, timeout: float = 60.0) -> None:  # condition: () -> bool
+    """Poll ``condition`` until it holds; fail with ``what`` after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+def stream_when(stub, frames: list[tuple[object, object]], timeout: float = 120.0) -> list:
+    """The replies of one ``StreamPoses`` call that sends each frame once its condition holds
+    (``(condition or None, EstimatePosesRequest)`` pairs, in order; a condition is polled with
+    :func:`wait_for`)."""
 
     def requests() -> Iterator[object]:
-        start = time.monotonic()
-        for at, frame in frames:
-            delay = start + at - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        for condition, frame in frames:
+            if condition is not None:
+                wait_for(condition, "the stream's next frame to be due")
             yield frame
 
     return list(stub.StreamPoses(requests(), timeout=timeout))
 
 
-def slow_and_fast_frames(points: np.ndarray) -> list[tuple[float, object]]:
+def slow_and_quick_frames(points: np.ndarray) -> tuple[object, object, object]:
     """A stream's frames for the frames-in-flight tests: a slow frame (ICP and the pose search, seconds
-    here) at 0 s, then two quick ones (no ICP) at 0.3 and 0.6 s, while the first is still running."""
+    here) and two quick ones (no ICP, tens of milliseconds), named ``slow``, ``quick1``, ``quick2``."""
     from service.grpc_api.generated import pose_estimation_pb2 as pb
 
     data = np.ascontiguousarray(points, dtype="<f4").tobytes()
@@ -354,4 +372,4 @@ def slow_and_fast_frames(points: np.ndarray) -> list[tuple[float, object]]:
         cloud = pb.PointCloud(data=data, point_count=len(points))
         return pb.EstimatePosesRequest(cloud=cloud, frame_id=name, options=pb.EstimateOptions(icp=icp))
 
-    return [(0.0, frame("slow", True)), (0.3, frame("quick1", False)), (0.6, frame("quick2", False))]
+    return frame("slow", True), frame("quick1", False), frame("quick2", False)

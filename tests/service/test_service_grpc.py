@@ -21,12 +21,13 @@ from service_testlib import (
     MAX_POINTS,
     WIDTH,
     grpc_stub,
+    metric,
     npy_bytes,
-    paced_stream,
     png16_bytes,
     render_scene,
     running_server,
-    slow_and_fast_frames,
+    slow_and_quick_frames,
+    stream_when,
 )
 
 from service.grpc_api.generated import pose_estimation_pb2 as pb
@@ -305,11 +306,16 @@ def test_stream_lock_step_answers_every_frame(stub) -> None:
     assert len({tuple(detections(r.result)) for r in good}) == 1  # the same frame, the same answer
 
 
-def test_stream_of_one_process_estimates_one_frame_at_a_time(stub) -> None:
+def test_stream_of_one_process_estimates_one_frame_at_a_time(stub, server) -> None:
     """One estimator process (the default): a stream's next frame waits for the one being estimated, so of
     two frames arriving meanwhile the older is dropped (``stream_frames_in_flight`` defaults to 1 here;
     ``test_service_processes`` has the two-process stream)."""
-    got = paced_stream(stub, slow_and_fast_frames(SCENE.points))
+    slow, quick1, quick2 = slow_and_quick_frames(SCENE.points)
+
+    def slow_running() -> bool:
+        return metric(server.url, "slprnet_inflight_requests") == 1
+
+    got = stream_when(stub, [(None, slow), (slow_running, quick1), (None, quick2)])
     assert [r.frame_id for r in got] == ["slow", "quick2"] and [r.frame_index for r in got] == [0, 2]
     assert got[-1].frames_received == 3 and got[-1].frames_dropped == 1
     assert all(r.WhichOneof("outcome") == "result" for r in got)

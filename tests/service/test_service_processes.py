@@ -24,13 +24,14 @@ from service_testlib import (
     REPO,
     WIDTH,
     grpc_stub,
-    paced_stream,
+    metric,
     png16_bytes,
     render_scene,
     serve_command,
     server_env,
-    slow_and_fast_frames,
+    slow_and_quick_frames,
     start_server,
+    stream_when,
 )
 
 from service.core.processes import cpu_shares
@@ -234,22 +235,58 @@ def test_processes_start_without_a_warm_up_too(tmp_path, transport_model) -> Non
 
 @needs_two_cpus
 def test_a_stream_estimates_a_frame_on_the_idle_process(tmp_path, transport_model) -> None:
-    """Two processes: while one estimates a slow frame, the stream's next frame goes to the idle one at
-    once (a third arriving meanwhile waits for a free slot instead of replacing it), and the replies keep
-    the frames' order though the quick frame finished first."""
+    """Two processes: while one estimates a slow frame, the stream's next frame is estimated on the idle
+    one at once, and the replies keep the frames' order though the quick frame finished first. When
+    another client holds the other process, the stream does not queue a frame behind its own: of two
+    quick frames arriving meanwhile the older is dropped, as with one process."""
     scene = render_scene(seed=2, n_objects=3)
+    slow, quick1, quick2 = slow_and_quick_frames(scene.points)
     multi = start_server(transport_model, tmp_path / "stream.log", processes=2)
     try:
         channel, stub = grpc_stub(multi.grpc_target)
-        got = paced_stream(stub, slow_and_fast_frames(scene.points))
-        channel.close()
+
+        def running(n: int):  # -> () -> bool
+            return lambda: metric(multi.url, "slprnet_inflight_requests") == n
+
+        processed = 'slprnet_stream_frames_total{outcome="processed"}'
+
+        beside: dict[str, float] = {}
+
+        def quick1_done() -> bool:
+            if metric(multi.url, processed) < 1:
+                return False
+            beside["running"] = metric(multi.url, "slprnet_inflight_requests")
+            return True
+
+        cpu, wall = cpu_seconds(multi.proc.pid), time.monotonic()
+        got = stream_when(stub, [(None, slow), (running(1), quick1), (quick1_done, quick2)])
+        cpu, wall = cpu_seconds(multi.proc.pid) - cpu, time.monotonic() - wall
+        assert beside == {"running": 1}, "quick1 was not estimated while the slow frame ran"
         assert [r.frame_id for r in got] == ["slow", "quick1", "quick2"]
         assert [r.frame_index for r in got] == [0, 1, 2]
         assert got[-1].frames_received == 3 and got[-1].frames_dropped == 0
         assert all(r.WhichOneof("outcome") == "result" and r.result.detections for r in got)
-        assert got[0].result.timing_ms.icp > 100 * max(got[1].result.timing_ms.icp, 1.0)  # ms
-        metrics = httpx.get(f"{multi.url}/metrics", timeout=5).text
-        assert 'slprnet_stream_frames_total{outcome="processed"} 3.0' in metrics
+        # The server process only decodes and forwards while the quick frame's reply waits for the slow
+        # one (a loop that kept waking up for the finished frame would burn a core meanwhile).
+        assert cpu < 0.3 * wall, (cpu, wall)
+
+        # Another client's request holds one process: the stream's quick frames find no idle one.
+        raw = scene.points.astype("<f4").tobytes()
+        other: dict[str, int] = {}
+        thread = threading.Thread(
+            target=lambda: other.update(
+                status=httpx.post(f"{multi.url}/v1/poses", content=raw, headers=RAW, timeout=60).status_code
+            )
+        )
+        wait_idle = running(0)
+        assert wait_idle()
+        thread.start()
+        got = stream_when(stub, [(running(1), slow), (running(2), quick1), (None, quick2)])
+        thread.join(60)
+        channel.close()
+        assert other == {"status": 200}
+        assert [r.frame_id for r in got] == ["slow", "quick2"] and got[-1].frames_dropped == 1
+        assert all(r.WhichOneof("outcome") == "result" for r in got)
     finally:
         multi.stop()
 
