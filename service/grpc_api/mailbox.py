@@ -69,10 +69,4 @@ class LatestMailbox(Generic[T]):
 
     async def get(self) -> T | None:
         """The waiting item (waiting for one if needed), or None when closed and empty."""
-        while not self._full:
-            if self._closed:
-                return None
-            self._changed.clear()
-            await self._changed.wait()
-        item, self._item, self._full = self._item, None, False
-        return item
+        return self.take() if await self.wait_ready() else None

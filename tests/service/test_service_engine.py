@@ -154,6 +154,30 @@ def test_mailbox_latest_wins() -> None:
     assert asyncio.run(scenario()) == [2, 3, 4, None]
 
 
+def test_mailbox_says_an_item_waits_without_taking_it() -> None:
+    """What a stream with frames in flight uses: it looks whether a frame waits, and takes it only when a
+    worker is free; a newer frame may replace it meanwhile, and a cancelled look takes nothing."""
+
+    async def scenario() -> None:
+        box: LatestMailbox[int] = LatestMailbox()
+        looking = asyncio.create_task(box.wait_ready())
+        await asyncio.sleep(0)
+        looking.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await looking
+        box.put(1)
+        assert await box.wait_ready() and await box.wait_ready()  # looking twice takes nothing
+        assert box.put(2)  # replaces the frame nobody took
+        assert box.take() == 2
+        with pytest.raises(LookupError, match="no item waits"):
+            box.take()
+        box.close()
+        assert not await box.wait_ready()
+        assert (box.received, box.dropped) == (2, 1)
+
+    asyncio.run(scenario())
+
+
 def test_settings_from_environment(monkeypatch) -> None:
     monkeypatch.setenv("SLPRNET_MAX_CONCURRENT", "3")
     monkeypatch.setenv("SLPRNET_LOG_LEVEL", "debug")
