@@ -110,11 +110,10 @@ class ModelSurface:
             cached = self._typical.get(key)
         if cached is not None:
             return cached
-        t = np.array([0.0, 0.0, distance_m])
-        counts = [
-            int(np.count_nonzero(self.visible(R, t, cos_min))) for R in super_fibonacci_rotations(views)
-        ]
-        value = float(np.median(counts)) if counts else 0.0
+        rotations = super_fibonacci_rotations(views)
+        centres = np.tile([0.0, 0.0, distance_m], (len(rotations), 1))
+        counts = np.count_nonzero(self.visible_many(rotations, centres, cos_min), axis=1)
+        value = float(np.median(counts)) if len(counts) else 0.0
         with self._lock:
             self._typical[key] = value
         return value
