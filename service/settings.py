@@ -70,6 +70,12 @@ class Settings(BaseSettings):
             starts while a worker is idle and replies keep the frames' order, so a stream uses the
             workers other clients leave idle; each frame then has fewer cores, so it comes back later
             but more frames come back per second (``benchmarks/service/README.md``).
+        stream_tracking: a camera stream's frame starts from the poses of the stream's last answer of the
+            same ``frame_id``: each part is refined where it was and searched only when the depth no longer
+            confirms it there, or it is new, or after the frames ``PostprocessConfig.track_max_frames`` /
+            ``track_min_score`` allow (:attr:`EstimateOptions.priors
+            <slprnet.pipeline.types.EstimateOptions.priors>`). For a fixed camera; a frame's ``track``
+            option overrides it (off for a camera on the arm). Unary requests never track.
         log_level: Python logging level name.
         access_log: log one line per HTTP request.
         warmup: run the model once before reporting ready.
@@ -112,6 +118,7 @@ class Settings(BaseSettings):
     api_key: SecretStr | None = None
     processes: int = Field(default=1, ge=1, le=256)
     stream_frames_in_flight: int | None = Field(default=None, ge=1)
+    stream_tracking: bool = True
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     access_log: bool = True
     warmup: bool = True

@@ -9,6 +9,8 @@ Pose sources:
 
 - default: the pose service with the shipped model (started here), or ``--server URL``: the real
   demo, every pose estimated from the depth frame;
+- ``--stream``: the same over one gRPC ``StreamPoses`` call per episode, so that the service tracks the
+  parts from one capture to the next (only what moved or appeared after a pick is searched again);
 - ``--robot-stack-only``: the simulation's own poses. This measures grasping, planning and execution
   alone (no perception) and is labelled so in every output; it never stands in for the real number.
 
@@ -65,7 +67,18 @@ def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
         },
         "failures": failures,
         "median_planning_time_s": _median([d["planning_time_s"] for r in reports for d in r["picks_detail"]]),
+        "median_perception_latency_s": _median(
+            [d["perception_latency_ms"] / 1000.0 for r in reports for d in r["picks_detail"]]
+        ),
+        "detections_tracked_fraction": _fraction(
+            sum(d.get("detections_tracked", 0) for r in reports for d in r["picks_detail"]),
+            sum(d.get("detections", 0) for r in reports for d in r["picks_detail"]),
+        ),
     }
+
+
+def _fraction(part: int, whole: int) -> float | None:
+    return round(part / whole, 4) if whole else None
 
 
 def _median(values: list[float]) -> float | None:
@@ -83,7 +96,9 @@ def markdown(summary: dict[str, Any]) -> str:
         f" (seeds {summary['seeds']}).",
         "",
         f"Parts dropped {summary['parts_dropped']}, delivered to the tote {summary['parts_in_tote']}. "
-        f"Median planning time {summary['median_planning_time_s']} s.",
+        f"Median planning time {summary['median_planning_time_s']} s, median perception latency "
+        f"{summary['median_perception_latency_s']} s, detections tracked "
+        f"{summary['detections_tracked_fraction']}.",
         "",
         "| seed | pick | class | fingers on part | lifted | pose error (mm / deg) |",
         "|---|---|---|---|---|---|",
@@ -106,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
         "--model", type=Path, help="ONNX model for the service started here (default: shipped)"
     )
     parser.add_argument("--robot-stack-only", action="store_true", help="simulation poses, no perception")
+    parser.add_argument(
+        "--stream", action="store_true", help="one gRPC stream per episode: the service tracks the parts"
+    )
     parser.add_argument("--min-picks", type=int, default=30)
     parser.add_argument("--min-seeds", type=int, default=3)
     parser.add_argument("--max-seeds", type=int, default=20)
@@ -164,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
 
         if args.server:
             with PoseClient(args.server, timeout=120) as client:
-                poses = ServicePoses(client)
+                poses = ServicePoses(client, stream=args.stream)
                 reports = episodes(poses)
         else:
             from service.settings import shipped_model_path
@@ -176,9 +194,9 @@ def main(argv: list[str] | None = None) -> int:
                 return 2
             with (
                 local_service(model, out / "service.log") as service,
-                PoseClient(service.http_url, timeout=120) as client,
+                PoseClient(service.grpc_url if args.stream else service.http_url, timeout=120) as client,
             ):
-                poses = ServicePoses(client)
+                poses = ServicePoses(client, stream=args.stream)
                 reports = episodes(poses)
         mode = poses.mode
     summary = summarize(reports, mode)

@@ -10,7 +10,8 @@
 #   bash benchmarks/service/bench_profiles.sh [OUT_PREFIX]   # writes OUT_PREFIX_{default,fast,pick}.json
 #
 # REQUESTS (default 2; a default-profile request takes ~25 s here) and STREAM_SECONDS (15) size the runs;
-# PROFILES ("default fast") picks profiles. The server inherits the environment, e.g. OMP_NUM_THREADS.
+# PROFILES ("default fast") picks profiles; BENCH_ARGS adds `slprnet bench` options to every profile (e.g.
+# --no-stream-tracking). The server inherits the environment, e.g. OMP_NUM_THREADS or SLPRNET_STREAM_TRACKING.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SLPRNET=${SLPRNET:-.venv/bin/slprnet}
@@ -18,6 +19,7 @@ PREFIX=${1:-benchmarks/service/bench}
 REQUESTS=${REQUESTS:-2}
 STREAM_SECONDS=${STREAM_SECONDS:-15}
 PROFILES=${PROFILES:-"default fast pick"}
+BENCH_ARGS=${BENCH_ARGS:-}
 HTTP_PORT=${HTTP_PORT:-18000}
 GRPC_PORT=${GRPC_PORT:-15051}
 
@@ -39,10 +41,10 @@ bench_profile() {
     sleep 1
   done
   local tmp="$PREFIX.$name.partial"
-  # $bench_args is split into words on purpose: it holds several options.
+  # $bench_args and $BENCH_ARGS are split into words on purpose: they hold several options.
   # shellcheck disable=SC2086
   if ! "$SLPRNET" bench --http "http://127.0.0.1:$HTTP_PORT" --grpc "127.0.0.1:$GRPC_PORT" \
-    --requests "$REQUESTS" --warmup 1 --stream-seconds "$STREAM_SECONDS" $bench_args --json > "$tmp"; then
+    --requests "$REQUESTS" --warmup 1 --stream-seconds "$STREAM_SECONDS" $bench_args $BENCH_ARGS --json > "$tmp"; then
     kill "$server"
     wait "$server" || true
     rm -f "$tmp"

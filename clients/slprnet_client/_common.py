@@ -95,6 +95,9 @@ class EstimateOptions:
         stop_early: search the parts in the network's order (least buried first) and stop once
             ``max_instances`` of them score at least ``min_score``: the next parts to pick in a fraction of
             the time of a whole frame, not necessarily the frame's best. Needs ``max_instances``.
+        track: gRPC streams only: start each frame from the poses of the stream's last answer and search
+            only the parts that moved or appeared (None: the server's default, on). Off for a camera that
+            moves between frames.
     """
 
     frame_id: str = "camera"
@@ -105,6 +108,7 @@ class EstimateOptions:
     max_depth: float | None = None
     icp: bool | None = None
     stop_early: bool = False
+    track: bool | None = None
 
     @classmethod
     def build(
@@ -117,6 +121,7 @@ class EstimateOptions:
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track: bool | None = None,
     ) -> EstimateOptions:
         """Check and normalise options.
 
@@ -146,6 +151,8 @@ class EstimateOptions:
             raise ValueError(f"stop_early must be True or False, got {stop_early!r}")
         if stop_early and max_instances is None:
             raise ValueError("stop_early needs max_instances: the count of parts to stop at")
+        if track is not None and not isinstance(track, bool):
+            raise ValueError(f"track must be True, False or None, got {track!r}")
         return cls(
             frame_id=str(frame_id),
             roi=box,
@@ -155,6 +162,7 @@ class EstimateOptions:
             max_depth=None if max_depth is None else float(max_depth),
             icp=None if icp is None else bool(icp),
             stop_early=stop_early,
+            track=track,
         )
 
     def query(self) -> dict[str, str]:

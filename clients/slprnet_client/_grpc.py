@@ -84,6 +84,8 @@ def _proto_options(options: EstimateOptions) -> Any:
     if options.min_score is not None:
         msg.min_score = options.min_score
     msg.stop_early = options.stop_early
+    if options.track is not None:
+        msg.track = options.track
     return msg
 
 

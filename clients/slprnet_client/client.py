@@ -117,6 +117,7 @@ def _option_dict(options: EstimateOptions) -> dict[str, Any]:
         "max_depth": options.max_depth,
         "icp": options.icp,
         "stop_early": options.stop_early,
+        "track": options.track,
     }
 
 
@@ -312,6 +313,7 @@ class PoseClient(_ClientBase):
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track: bool | None = None,
     ) -> Iterator[StreamResult]:
         """Send frames and yield one :class:`StreamResult` per answered frame, as results arrive.
 
@@ -324,6 +326,9 @@ class PoseClient(_ClientBase):
             frames: :class:`Frame` objects, ``(frame_id, array)`` pairs or bare arrays (an ``(N, 3)``
                 float array is a cloud, any other 2-D array a depth image).
             intrinsics, depth_scale: for depth frames that do not carry their own.
+            track: gRPC only: each frame starts from the poses of the stream's last answer, so parts
+                that stayed put are refined instead of searched (None: the server's default, on; False
+                for a camera that moves between frames). Over HTTP every frame is searched anew.
             Other arguments: options applied to every frame, as :meth:`estimate`.
 
         Raises:
@@ -331,7 +336,7 @@ class PoseClient(_ClientBase):
             PoseServiceError: the stream itself failed (e.g. the server went away).
         """
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track
         )
         prepared = (_prepare_frame(f, i, intrinsics, depth_scale, options) for i, f in enumerate(frames))
         if self.transport == "grpc":
@@ -497,10 +502,11 @@ class AsyncPoseClient(_ClientBase):
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track: bool | None = None,
     ) -> AsyncIterator[StreamResult]:
         """See :meth:`PoseClient.stream`."""
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track
         )
 
         async def prepared() -> AsyncIterator[_Prepared]:

@@ -69,6 +69,8 @@ class Detection:
         matrix: ``(4, 4)`` ``T_camera_object`` (read-only; :meth:`as_matrix` gives a writable copy).
         refinement: ICP statistics.
         support: sampled points that voted for the instance.
+        tracked: the pose was carried over from an earlier frame of a gRPC stream and verified against
+            this frame (``stream(track=...)``) rather than searched anew.
     """
 
     id: int
@@ -80,6 +82,7 @@ class Detection:
     matrix: FloatArray
     refinement: Refinement
     support: int = 0
+    tracked: bool = False
 
     @property
     def rotation(self) -> FloatArray:
@@ -125,6 +128,7 @@ class Detection:
         matrix: Sequence[float],
         refinement: Refinement,
         support: int = 0,
+        tracked: bool = False,
     ) -> Detection:
         return cls(
             id=int(id),
@@ -136,6 +140,7 @@ class Detection:
             matrix=_readonly(matrix, (4, 4), "matrix"),
             refinement=refinement,
             support=int(support),
+            tracked=bool(tracked),
         )
 
     @classmethod
@@ -178,6 +183,7 @@ class Detection:
                 converged=bool(r.converged),
             ),
             support=msg.support,
+            tracked=msg.tracked,
         )
 
 

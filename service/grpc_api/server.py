@@ -11,12 +11,15 @@ processes the previous one, so under backpressure the newest frame is answered a
 are dropped (counted in every reply). With several estimator processes a stream has up to
 ``Settings.stream_frames_in_flight`` frames in flight, a further one only while a worker is idle, and its
 replies keep the frames' order. A bad frame gets a reply with an ``error`` and the stream goes on.
+With tracking (``Settings.stream_tracking`` or a frame's ``options.track``) a frame starts from the poses
+of the stream's newest answer (:attr:`~slprnet.pipeline.estimator.EstimateOptions.priors`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import collections
+import dataclasses
 import hmac
 import logging
 import time
@@ -43,12 +46,15 @@ from service.grpc_api.generated import pose_estimation_pb2 as pb
 from service.grpc_api.generated import pose_estimation_pb2_grpc as pb_grpc
 from service.grpc_api.mailbox import LatestMailbox
 from service.settings import MB, Settings
+from slprnet.pipeline.estimator import EstimateResult, PosePrior
 
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PoseEstimation"].full_name
 MAX_MESSAGE_BYTES = 64 * MB
 API_KEY_METADATA = "x-api-key"
+# frame_ids of one stream whose poses are kept for tracking.
+TRACKED_CAMERAS = 8
 REQUEST_ID_METADATA = "x-request-id"
 
 SERVER_OPTIONS = [
@@ -88,17 +94,25 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         await context.abort(exc.grpc_code, exc.detail, trailing_metadata=trailer)
 
     async def _estimate(
-        self, request: Any, request_id: str, on_submit: Callable[[], None] | None = None
-    ) -> Any:
-        """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse``; raises :class:`ServiceError`.
+        self,
+        request: Any,
+        request_id: str,
+        on_submit: Callable[[], None] | None = None,
+        priors: list[PosePrior] | None = None,
+    ) -> tuple[Any, EstimateResult]:
+        """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse`` and the pipeline's result; raises
+        :class:`ServiceError`.
 
         ``on_submit`` is called in the same step as the estimate is handed to the engine (after decoding),
         so a caller counting its requests not yet in the engine never sees one in neither place.
+        ``priors``: the poses of an earlier frame to track (:attr:`EstimateOptions.priors`).
         """
         engine = self.engine
         if not engine.ready:
             raise NotReady(engine.not_ready_reason, retry_after_s=self.settings.retry_after_s)
         options = options_from_proto(request)
+        if priors:
+            options = dataclasses.replace(options, priors=priors)
         which = request.WhichOneof("input")
         max_points = self.settings.max_points
         start = time.perf_counter()
@@ -133,13 +147,20 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             )
         else:
             raise InvalidInput("the request carries neither a cloud nor a depth image")
-        return response_to_proto(PoseResponse.from_result(result, engine.model_info, request_id))
+        response = response_to_proto(PoseResponse.from_result(result, engine.model_info, request_id))
+        for detection, instance in zip(response.detections, result.instances, strict=True):
+            detection.tracked = instance.tracked
+        return response, result
 
     async def EstimatePoses(self, request: Any, context: Any) -> Any:
         start = time.perf_counter()
         request_id = _metadata(context, REQUEST_ID_METADATA) or uuid.uuid4().hex
         try:
-            response = await self._estimate(request, request_id[:128])
+            if request.options.HasField("track"):
+                raise InvalidInput(
+                    "options.track is a StreamPoses option: a unary request has no earlier frame to track"
+                )
+            response, _ = await self._estimate(request, request_id[:128])
         except ServiceError as exc:
             self._record("EstimatePoses", exc.grpc_code, start)
             await self._abort(context, exc)
@@ -166,20 +187,37 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         # Frames of this stream taken from the mailbox and not yet handed to the engine (decoding): the
         # engine does not count them among its busy workers yet.
         starting = 0
+        # Tracking, per frame_id (the camera's frame, ROS header.frame_id: one stream may carry several
+        # cameras): the index and poses of the newest frame answered. A few frame_ids at most, the least
+        # recently answered forgotten first, so frames that each carry their own id cost no memory.
+        tracks: collections.OrderedDict[str, tuple[int, list[PosePrior]]] = collections.OrderedDict()
 
         async def answer(index: int, frame: Any) -> Any:
             nonlocal starting
             submitted = False
+            frame_id = frame.frame_id or "camera"
+            track = frame.options.track if frame.options.HasField("track") else self.settings.stream_tracking
 
             def on_submit() -> None:
                 nonlocal starting, submitted
                 starting -= 1
                 submitted = True
 
-            reply = pb.StreamPosesResponse(frame_id=frame.frame_id or "camera", frame_index=index)
+            reply = pb.StreamPosesResponse(frame_id=frame_id, frame_index=index)
             try:
-                reply.result.CopyFrom(await self._estimate(frame, f"{stream_id}-{index}", on_submit))
+                known = tracks.get(frame_id) if track else None
+                priors = known[1] if known is not None else None
+                response, result = await self._estimate(frame, f"{stream_id}-{index}", on_submit, priors)
+                reply.result.CopyFrom(response)
                 self.metrics.stream_frames.labels(outcome="processed").inc()
+                # Frames in flight side by side may finish out of order: only a newer frame's poses
+                # replace a camera's priors; a frame that does not track leaves none behind it.
+                newest = tracks.get(frame_id)
+                if newest is None or index > newest[0]:
+                    tracks[frame_id] = (index, result.priors if track else [])
+                    tracks.move_to_end(frame_id)
+                    while len(tracks) > TRACKED_CAMERAS:
+                        tracks.popitem(last=False)
             except ServiceError as exc:
                 reply.error.CopyFrom(pb.FrameError(code=exc.grpc_code.value[0], message=exc.detail))
                 self.metrics.stream_frames.labels(outcome="failed").inc()

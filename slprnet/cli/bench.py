@@ -7,8 +7,11 @@ generated (physics drop + rendering, :mod:`slprnet.scenes`) and sent as a 16-bit
    measured by the client, end to end);
 2. throughput over HTTP with 1 and with 4 concurrent clients (requests per second, and their ratio);
 3. streaming: frames offered at ``--stream-fps`` for ``--stream-seconds`` on one ``StreamPoses`` call;
-   reports the frames answered per second, the frames the server dropped (latest frame wins) and the
-   median time from sending an answered frame to its reply.
+   reports the frames answered per second, the frames the server dropped (latest frame wins), the
+   median time from sending an answered frame to its reply and the share of detections the server
+   tracked (carried over from the stream's previous answer: every frame is the same static bin, so with
+   the server's tracking on, the frames after the first are refined, not searched; ``--no-stream-track``
+   asks for every frame to be searched anew).
 
 Every request asks for the whole frame, or with ``--max-instances`` / ``--min-score`` / ``--stop-early``
 for what a robot's pick request asks (the next few parts, the search stopping once it has them).
@@ -52,6 +55,11 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stream-fps", type=float, default=15.0, help="frame rate offered on the stream")
     parser.add_argument("--stream-seconds", type=float, default=10.0, help="length of the stream run")
     parser.add_argument("--no-icp", action="store_true", help="ask for poses without ICP refinement")
+    parser.add_argument(
+        "--no-stream-tracking",
+        action="store_true",
+        help="ask the stream not to track (every frame searched anew; default: the server's setting)",
+    )
     parser.add_argument(
         "--max-instances", type=int, default=None, help="ask for at most this many parts (default: all)"
     )
@@ -245,11 +253,11 @@ def _throughput(call: Any, clients: int, n_per_client: int) -> dict[str, Any]:
     }
 
 
-def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
+def _stream(c: _Clients, fps: float, seconds: float, track: bool | None) -> dict[str, Any]:
     n_frames = max(1, int(fps * seconds))
     period = 1.0 / fps
 
-    sent: dict[str, float] = {}
+    sent: dict[int, float] = {}  # by frame_index: every frame has the camera's one frame_id
 
     def frames() -> Any:
         start = time.perf_counter()
@@ -259,11 +267,13 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
                 time.sleep(delay)
             req = c.pb.EstimatePosesRequest()
             req.CopyFrom(c.request)
-            req.frame_id = f"bench-{i}"
-            sent[req.frame_id] = time.perf_counter()
+            req.frame_id = "bench"
+            if track is not None:
+                req.options.track = track
+            sent[i] = time.perf_counter()
             yield req
 
-    answered = errors = 0
+    answered = errors = detections = tracked = 0
     ages: list[float] = []  # seconds from sending an answered frame to its reply
     last = None
     start = time.perf_counter()
@@ -272,8 +282,9 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
             last = reply
             if reply.WhichOneof("outcome") == "result":
                 answered += 1
-                if reply.frame_id in sent:
-                    ages.append(time.perf_counter() - sent[reply.frame_id])
+                ages.append(time.perf_counter() - sent[reply.frame_index])
+                detections += len(reply.result.detections)
+                tracked += sum(d.tracked for d in reply.result.detections)
             else:
                 errors += 1
     except c.grpc.RpcError:
@@ -287,6 +298,7 @@ def _stream(c: _Clients, fps: float, seconds: float) -> dict[str, Any]:
         "dropped": int(last.frames_dropped) if last is not None else n_frames,
         "answered_fps": answered / wall,
         "reply_ms_p50": float(np.percentile(ages, 50)) * 1000.0 if ages else None,
+        "tracked_fraction": tracked / detections if detections else None,
         "seconds": wall,
     }
 
@@ -348,7 +360,9 @@ def _bench(args: argparse.Namespace) -> int:
         # No speedup to report when every single-client request failed (they are counted as errors).
         speedup = many["rps"] / one["rps"] if one["rps"] > 0 else None
         results["throughput"] = {"one_client": one, "concurrent": many, "speedup": speedup}
-        results["stream"] = _stream(clients, args.stream_fps, args.stream_seconds)
+        results["stream"] = _stream(
+            clients, args.stream_fps, args.stream_seconds, False if args.no_stream_tracking else None
+        )
     finally:
         clients.channel.close()
     if args.json:
@@ -379,5 +393,10 @@ def _bench(args: argparse.Namespace) -> int:
         f"stream: offered {s['offered_fps']:g} fps, answered {s['answered_fps']:.2f} fps, "
         f"dropped {s['dropped']} of {s['frames']} frames, errors {s['errors']}"
         + ("" if s["reply_ms_p50"] is None else f", reply p50 {s['reply_ms_p50']:.0f} ms after its frame")
+        + (
+            ""
+            if s["tracked_fraction"] is None
+            else f", {100 * s['tracked_fraction']:.0f} % detections tracked"
+        )
     )
     return 0

@@ -53,6 +53,13 @@ def register(parser: argparse.ArgumentParser) -> None:
         help="report ready without a warm-up run",
     )
     parser.add_argument(
+        "--no-stream-tracking",
+        dest="stream_tracking",
+        action="store_false",
+        default=None,
+        help="search every frame of a camera stream anew (default: refine the stream's last poses first)",
+    )
+    parser.add_argument(
         "--no-access-log",
         dest="access_log",
         action="store_false",
@@ -69,7 +76,7 @@ def _settings(args: argparse.Namespace) -> Any:
 
     overrides = {
         field: getattr(args, field)
-        for field in [f for _, f, _, _ in _OPTIONS] + ["warmup", "access_log"]
+        for field in [f for _, f, _, _ in _OPTIONS] + ["warmup", "access_log", "stream_tracking"]
         if getattr(args, field, None) is not None
     }
     try:

@@ -18,11 +18,13 @@ snapshots of the whole episode and the same as a GIF.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import queue
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -126,24 +128,32 @@ class ServicePoses:
 
     Args:
         client: a ``PoseClient`` (HTTP or gRPC).
+        stream: send an episode's captures on one gRPC ``StreamPoses`` call, a capture at a time, so that
+            the service tracks the parts between them: after a pick only what moved or appeared is
+            searched again (the camera is fixed). Needs a ``grpc://`` client. Off: one request per capture.
     """
 
     mode = MODE_SERVICE
 
-    def __init__(self, client: Any) -> None:
+    def __init__(self, client: Any, stream: bool = False) -> None:
+        if stream and client.transport != "grpc":
+            raise ValueError(f"stream mode needs a grpc:// pose service, got {client.url}")
         self.client = client
+        self.stream = stream
         self.info = client.model_info()
         self.class_names = list(self.info.class_names)
+        self._frames: queue.Queue[Any] | None = None
+        self._replies: Iterator[Any] | None = None
 
     def __call__(self, capture: Capture, frame_id: str) -> Perception:
         start = time.perf_counter()
-        result = self.client.estimate_depth(
-            capture.depth,
-            capture.intrinsics_dict(),
-            capture.depth_scale,
-            frame_id=frame_id,
-            roi=None if capture.bin_roi is None else capture.bin_roi.reshape(-1).tolist(),
-        )
+        roi = None if capture.bin_roi is None else capture.bin_roi.reshape(-1).tolist()
+        if self.stream:
+            result = self._streamed(capture, roi)
+        else:
+            result = self.client.estimate_depth(
+                capture.depth, capture.intrinsics_dict(), capture.depth_scale, frame_id=frame_id, roi=roi
+            )
         latency = (time.perf_counter() - start) * 1000.0
         parts, dets = [], []
         for d in result.detections:
@@ -155,12 +165,50 @@ class ServicePoses:
                     "visibility": d.visibility,
                     "T_camera_object": T_cam,
                     "id": d.id,
+                    "tracked": d.tracked,
                 }
             )
             parts.append(
                 ObservedPart(d.class_name, capture.T_world_camera @ T_cam, d.score, d.visibility, ref=d.id)
             )
         return Perception(parts, dets, latency, float(result.timing_ms.get("total", 0.0)))
+
+    def _streamed(self, capture: Capture, roi: list[float] | None) -> Any:
+        from slprnet_client import Frame, PoseServiceError
+
+        if self._replies is None:
+            frames: queue.Queue[Any] = queue.Queue()
+            # Every capture has the camera's one frame_id (the service tracks per frame_id); the bin's
+            # region is the episode's, the camera being fixed.
+            self._replies = iter(self.client.stream(iter(frames.get, None), frame_id="camera", roi=roi))
+            self._frames = frames
+        assert self._frames is not None
+        self._frames.put(
+            Frame(depth=capture.depth, intrinsics=capture.intrinsics_dict(), depth_scale=capture.depth_scale)
+        )
+        try:
+            reply = next(self._replies, None)
+        except BaseException:
+            self.end_episode()  # the stream is dead: the next capture opens a new one
+            raise
+        if reply is None:
+            self.end_episode()
+            raise PoseServiceError("the pose stream ended before answering the capture", code="UNAVAILABLE")
+        if reply.error is not None:
+            raise reply.error
+        return reply.result
+
+    def end_episode(self) -> None:
+        """Close the episode's stream (the next bin is another scene: nothing to track)."""
+        frames, replies = self._frames, self._replies
+        self._frames = self._replies = None
+        if frames is None or replies is None:
+            return
+        frames.put(None)  # ends the requests, which frees the gRPC thread waiting for the next frame
+        # A stream that already failed has nothing left to close; its error was raised where it happened.
+        with contextlib.suppress(Exception):
+            for _ in replies:
+                pass
 
 
 class SimulatedPoses:
@@ -370,6 +418,9 @@ def run_episode(
                 "planning_time_s": round(plan.planning_time_s, 3),
                 "targets_tried": plan.targets_tried,
                 "perception_latency_ms": round(seen.latency_ms, 1),
+                # With ServicePoses(stream=True): detections carried over from the last capture.
+                "detections_tracked": sum(bool(d.get("tracked")) for d in seen.detections),
+                "detections": len(seen.detections),
                 "server_time_ms": None if seen.server_ms is None else round(seen.server_ms, 1),
                 "fingers_closed_on_part": result.closed_on_part,
                 "part_lifted": result.lifted,
@@ -412,6 +463,9 @@ def run_episode(
         return report
     finally:
         cell.close()
+        end_episode = getattr(poses, "end_episode", None)
+        if end_episode is not None:
+            end_episode()
 
 
 def invert(T: FloatArray) -> FloatArray:

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance
+from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance, track_pose
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
@@ -47,8 +47,10 @@ from slprnet.pipeline.types import (
     IcpConfig,
     Instance,
     ModelInfo,
+    PosePrior,
     PostprocessConfig,
     Refinement,
+    Track,
 )
 
 if TYPE_CHECKING:
@@ -63,9 +65,11 @@ __all__ = [
     "ModelInfo",
     "ModelOutputError",
     "PoseEstimator",
+    "PosePrior",
     "PostprocessConfig",
     "Refinement",
     "Runner",
+    "Track",
 ]
 
 log = logging.getLogger(__name__)
@@ -219,6 +223,7 @@ class PoseEstimator:
         for o in opts:
             if o.stop_early and o.max_instances is None:
                 raise ValueError("stop_early needs max_instances: the count of instances to stop at")
+            self._check_priors(o)
         pre: list[PreprocessedCloud] = []
         t_pre: list[float] = []
         for cloud, o in zip(clouds, opts, strict=True):
@@ -273,9 +278,12 @@ class PoseEstimator:
             alternatives = (
                 alternative_classes(votes, instances, self.classes, self.config, keep) if searched else None
             )
+            priors: list[PosePrior] = []
             if o.icp and instances:
                 stop_at = (o.max_instances, o.min_score) if o.stop_early and o.max_instances else None
-                instances = self._refine(instances, SceneCloud(p.full), alternatives, stop_at)
+                instances, priors = self._refine(
+                    instances, SceneCloud(p.full), alternatives, stop_at, o.priors
+                )
             if searched:
                 instances = select_instances(instances, self.config, o.max_instances, o.min_score)
             t_icp = _ms(start)
@@ -293,6 +301,7 @@ class PoseEstimator:
                     frame_id=o.frame_id,
                     n_points_input=p.n_input,
                     n_points_used=len(p.full),
+                    priors=priors,
                 )
             )
         return results
@@ -347,6 +356,22 @@ class PoseEstimator:
             )
         return {self.model_info.class_index(c) for c in options.classes}
 
+    def _check_priors(self, options: EstimateOptions) -> None:
+        if options.priors is None:
+            return
+        if not isinstance(options.priors, Sequence) or isinstance(options.priors, str):
+            raise ValueError(
+                f"priors must be a list of PosePrior values, got {type(options.priors).__name__}"
+            )
+        for prior in options.priors:
+            if not isinstance(prior, PosePrior):
+                raise ValueError(f"priors must be PosePrior values, got {type(prior).__name__}")
+            if prior.class_name not in self.model_info.class_names:
+                raise ValueError(
+                    f"a prior has the unknown class {prior.class_name!r}; the model knows "
+                    f"{list(self.model_info.class_names)}"
+                )
+
     def _infer(self, batch: np.ndarray) -> list[dict[str, Any]]:
         """Run the network on (B, N, 3) float32 and split its outputs per cloud, checking the contract."""
         raw = self.runner(batch.astype(np.float32, copy=False))
@@ -374,20 +399,60 @@ class PoseEstimator:
         scene: SceneCloud,
         alternatives: Sequence[tuple[int, ...]] | None = None,
         stop_at: tuple[int, float | None] | None = None,
-    ) -> list[Instance]:
+        priors: Sequence[PosePrior] | None = None,
+    ) -> tuple[list[Instance], list[PosePrior]]:
+        """The instances refined (or searched), and the priors the search leaves for the next frame."""
         icp: IcpConfig = self.config.icp
         if icp.search_starts > 0:
-            return self._search(instances, scene, alternatives, stop_at)
+            return self._search(instances, scene, alternatives, stop_at, priors)
 
         def refine_one(inst: Instance) -> Instance:
-            spec = self.classes[inst.class_index - 1]
-            surface = self.surfaces.get(self.objects[spec.name])
+            spec, surface = self._class_surface(inst.class_index)
             R, t, refinement = refine_pose(
                 scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp
             )
             return inst.replace(R=R, t=t, refinement=refinement)
 
-        return self.workers.map(refine_one, instances)
+        return self.workers.map(refine_one, instances), []
+
+    def _match_priors(
+        self, instances: list[Instance], alternatives: list[tuple[int, ...]], priors: Sequence[PosePrior]
+    ) -> list[tuple[int, PosePrior] | None]:
+        """For each instance, the prior it is tracked from (with the prior's class index), or None.
+
+        A prior of the instance's class or of one of its alternative classes whose network centre lies
+        within ``track_radius_factor`` diameters of the instance's (the network's); nearest pairs first,
+        each prior and each instance in one pair at most.
+        Priors carried over ``track_max_frames`` frames already (one frame, for those whose search
+        scored below ``track_min_score``) are not used.
+        """
+        pairs: list[tuple[float, int, int, int]] = []
+        for p, prior in enumerate(priors):
+            low = prior.searched_score < self.config.track_min_score
+            if prior.tracked_frames >= (
+                min(1, self.config.track_max_frames) if low else self.config.track_max_frames
+            ):
+                continue
+            index = self.model_info.class_index(prior.class_name)
+            radius = self.config.track_radius_factor * self.classes[index - 1].diameter_m
+            for i, (inst, others) in enumerate(zip(instances, alternatives, strict=True)):
+                if index != inst.class_index and index not in others:
+                    continue
+                distance = float(np.linalg.norm(prior.detected_t - inst.t))
+                if distance <= radius:
+                    pairs.append((distance, i, p, index))
+        matched: list[tuple[int, PosePrior] | None] = [None] * len(instances)
+        used: set[int] = set()
+        for _, i, p, index in sorted(pairs):
+            if matched[i] is None and p not in used:
+                matched[i] = (index, priors[p])
+                used.add(p)
+        return matched
+
+    def _class_surface(self, index: int) -> tuple[ClassSpec, ModelSurface]:
+        """Class ``index`` (1..C) and its object's model samples."""
+        spec = self.classes[index - 1]
+        return spec, self.surfaces.get(self.objects[spec.name])
 
     def _settles_class(self, outcome: SearchOutcome, surface: ModelSurface) -> bool:
         """Whether the search's best fit confirms enough of its visible side that the instance's other
@@ -414,7 +479,8 @@ class PoseEstimator:
         scene: SceneCloud,
         alternatives: Sequence[tuple[int, ...]] | None = None,
         stop_at: tuple[int, float | None] | None = None,
-    ) -> list[Instance]:
+        priors: Sequence[PosePrior] | None = None,
+    ) -> tuple[list[Instance], list[PosePrior]]:
         """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
         on the worker threads; the score becomes the share of the refined pose's visible side that the
         depth data confirms, and instances that converged onto the same part merge.
@@ -427,9 +493,17 @@ class PoseEstimator:
         An instance with alternative classes is searched as each of them too and keeps the class whose
         fit explains the most observed surface (confirmed area less weighted violations): the share of a
         part that is confirmed would favour a small object fitted into a large part's face.
+
+        An instance detected where a prior's was (:attr:`EstimateOptions.priors`) is first refined from
+        that prior's pose (:meth:`_match_priors`, :func:`~slprnet.pipeline.hypotheses.track_pose`) and
+        searched only when that pose no longer scores :attr:`PostprocessConfig.track_keep_ratio` of the
+        prior's searched score.
         """
         icp: IcpConfig = self.config.icp
-        alts = list(alternatives) if alternatives is not None else [() for _ in instances]
+        alts: list[tuple[int, ...]] = (
+            list(alternatives) if alternatives is not None else [() for _ in instances]
+        )
+        matched = self._match_priors(instances, alts, priors or ())
 
         def as_class(inst: Instance, index: int, surface: ModelSurface, result: tuple[Any, ...]) -> Instance:
             spec = self.classes[index - 1]
@@ -443,12 +517,27 @@ class PoseEstimator:
                 score=support.confirmed_fraction(icp.violation_weight, self._min_facing(surface)),
             )
 
-        def search_one(job: tuple[Instance, tuple[int, ...]]) -> Instance | None:
-            inst, others = job
+        def track(inst: Instance, index: int, prior: PosePrior) -> Instance | None:
+            spec, surface = self._class_surface(index)
+            result = track_pose(scene, prior.R, prior.t, surface, spec.diameter_m, spec.symmetry, icp)
+            if result is None:
+                return None
+            kept = as_class(inst, index, surface, result)
+            if kept.score < self.config.track_keep_ratio * prior.searched_score:
+                return None
+            return kept.replace(track=Track(prior.searched_score, prior.tracked_frames + 1))
+
+        def search_one(
+            job: tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None],
+        ) -> Instance | None:
+            inst, others, match = job
+            if match is not None:
+                tracked = track(inst, *match)
+                if tracked is not None:
+                    return tracked
             searched = []
             for index in (inst.class_index, *others):
-                spec = self.classes[index - 1]
-                surface = self.surfaces.get(self.objects[spec.name])
+                spec, surface = self._class_surface(index)
                 outcome = search_instance(scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
                 if outcome is not None and outcome.candidates:
                     # (None: fewer scene points near it than ICP needs, no part can be there.)
@@ -488,20 +577,39 @@ class PoseEstimator:
                 ranked, diameters, self.config.nms_radius_factor, self.config.nms_across_classes
             )
 
-        jobs = list(zip(instances, alts, strict=True))
+        jobs = list(zip(instances, alts, matched, strict=True))
+        # (network instance, what the search or tracking made of it), every instance searched.
+        done: list[tuple[Instance, Instance]] = []
+
+        def run(wave: list[tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None]]) -> None:
+            results = self.workers.map(search_one, wave)
+            done.extend((job[0], found) for job, found in zip(wave, results, strict=True) if found)
+
         if stop_at is None:
-            return distinct([inst for inst in self.workers.map(search_one, jobs) if inst])
-        count, min_score = stop_at
-        threshold = self.config.min_score if min_score is None else min_score
-        # A wave is as wide as the pool but no wider than the parts still missing: a part searched alone
-        # still has both cores (Open3D's registrations use every core), and one more part in the wave is
-        # one more search to wait for (measured, ad hoc: 0.57 s against 0.77 s a mixed bin for one part).
-        # The parts searched depend only on the worker count, not on which thread finishes first.
-        found: list[Instance] = []
-        start, missing = 0, count
-        while start < len(jobs) and missing > 0:
-            wave = jobs[start : start + min(self.workers.workers, missing)]
-            found += [inst for inst in self.workers.map(search_one, wave) if inst]
-            start += len(wave)
-            missing = count - sum(inst.score >= threshold for inst in distinct(found))
-        return distinct(found)
+            run(jobs)
+        else:
+            count, min_score = stop_at
+            threshold = self.config.min_score if min_score is None else min_score
+            # A wave is as wide as the pool but no wider than the parts still missing: a part searched
+            # alone still has both cores (Open3D's registrations use every core), and one more part in the
+            # wave is one more search to wait for (measured, ad hoc: 0.57 s against 0.77 s a mixed bin for
+            # one part). The parts searched depend only on the worker count, not on which thread finishes
+            # first.
+            start, missing = 0, count
+            while start < len(jobs) and missing > 0:
+                wave = jobs[start : start + min(self.workers.workers, missing)]
+                run(wave)
+                start += len(wave)
+                missing = count - sum(inst.score >= threshold for inst in distinct([f for _, f in done]))
+        priors = [
+            PosePrior(
+                found.class_name,
+                found.R,
+                found.t,
+                detected.t,
+                found.score if found.track is None else found.track.searched_score,
+                0 if found.track is None else found.track.frames,
+            )
+            for detected, found in done
+        ]
+        return distinct([found for _, found in done]), priors

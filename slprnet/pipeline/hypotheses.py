@@ -432,6 +432,17 @@ class SearchOutcome:
         return float(net * self.sample_step * surface.area_per_sample_m2)
 
 
+def _judged_crop(
+    scene: SceneCloud, t: np.ndarray, diameter_m: float, config: IcpConfig
+) -> tuple[np.ndarray, RayIndex, float] | None:
+    """The scene points (P, 3) a search around centre ``t`` (3,) fits and judges, their depth-test index
+    and tolerance (metres); None when fewer than ``config.min_crop_points`` lie there."""
+    crop = scene.crop(t, config.search_crop_factor * diameter_m)
+    if len(crop) < config.min_crop_points:
+        return None
+    return crop, RayIndex(crop), max(config.depth_tolerance_factor * diameter_m, config.min_distance_m)
+
+
 def search_instance(
     scene: SceneCloud,
     R: np.ndarray,
@@ -455,14 +466,13 @@ def search_instance(
         The search's candidates, or None when too few scene points lie near the instance to judge any
         pose.
     """
-    crop = scene.crop(np.asarray(t, dtype=np.float64), config.search_crop_factor * diameter_m)
-    if len(crop) < config.min_crop_points:
-        return None
-    rays = RayIndex(crop)
-    target = scene_target(crop, diameter_m, config.search_voxel_factor, config)
-    tolerance = max(config.depth_tolerance_factor * diameter_m, config.min_distance_m)
-    step = max(len(surface.points) // config.search_samples, 1)
     t = np.asarray(t, dtype=np.float64)
+    judged = _judged_crop(scene, t, diameter_m, config)
+    if judged is None:
+        return None
+    crop, rays, tolerance = judged
+    target = scene_target(crop, diameter_m, config.search_voxel_factor, config)
+    step = max(len(surface.points) // config.search_samples, 1)
     starts = np.concatenate(
         [np.asarray(R, dtype=np.float64)[None], start_rotations(symmetry, config.search_starts)]
     )
@@ -498,6 +508,31 @@ def search_instance(
     return SearchOutcome(candidates, rays, tolerance, step)
 
 
+def _unleashed(config: IcpConfig) -> IcpConfig:
+    # The depth test judges every refined pose, so ICP needs no leash here: a move limit would only return
+    # the coarser search pose where fine ICP turned or slid it further (measured: AP 0.47 with the
+    # network path's 30 degree / 0.25 diameter limits, 0.52 without, 10 hard scenes).
+    return replace(config, max_rotation_deg=180.0, max_translation_factor=config.search_crop_factor)
+
+
+def _refine_and_judge(
+    scene: SceneCloud,
+    R: np.ndarray,
+    t: np.ndarray,
+    rays: RayIndex,
+    tolerance_m: float,
+    surface: ModelSurface,
+    diameter_m: float,
+    symmetry: Symmetry,
+    config: IcpConfig,
+) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport]:
+    """Coarse-to-fine ICP from ``(R (3, 3), t (3,))`` (``config`` unleashed), then the depth test of the
+    refined pose's visible side (unoccluded by the model itself) against ``rays``."""
+    R1, t1, refinement = refine_pose(scene, R, t, surface, diameter_m, symmetry, config)
+    visible = surface.points[surface.visible(R1, t1, config.facing_cos)]
+    return R1, t1, refinement, depth_support(rays, visible @ R1.T + t1, tolerance_m)
+
+
 def refine_search(
     scene: SceneCloud,
     outcome: SearchOutcome,
@@ -512,23 +547,46 @@ def refine_search(
         ``(R, t, refinement, support)`` with ``support`` the depth test of the returned pose over the
         visible model side (unoccluded by the model itself), or None when the search left no candidate.
     """
-    # The depth test judges every refined pose, so ICP needs no leash here: a move limit would only return
-    # the coarser search pose where fine ICP turned or slid it further (measured: AP 0.47 with the
-    # network path's 30 degree / 0.25 diameter limits, 0.52 without, 10 hard scenes).
-    unleashed = replace(config, max_rotation_deg=180.0, max_translation_factor=config.search_crop_factor)
+    unleashed = _unleashed(config)
     best: tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None = None
     best_score = -np.inf
     lead = outcome.candidates[0].score if outcome.candidates else 0.0
     for cand in outcome.candidates:
         if lead > 0 and cand.score < config.refine_score_ratio * lead:
             break  # candidates are sorted best first
-        R1, t1, refinement = refine_pose(scene, cand.R, cand.t, surface, diameter_m, symmetry, unleashed)
-        visible = surface.points[surface.visible(R1, t1, config.facing_cos)]
-        support = depth_support(outcome.rays, visible @ R1.T + t1, outcome.tolerance_m)
-        score = support.score(config.violation_weight, len(surface.points))
+        result = _refine_and_judge(
+            scene, cand.R, cand.t, outcome.rays, outcome.tolerance_m, surface, diameter_m, symmetry, unleashed
+        )
+        score = result[3].score(config.violation_weight, len(surface.points))
         if score > best_score:
-            best, best_score = (R1, t1, refinement, support), score
+            best, best_score = result, score
     return best
+
+
+def track_pose(
+    scene: SceneCloud,
+    R: np.ndarray,
+    t: np.ndarray,
+    surface: ModelSurface,
+    diameter_m: float,
+    symmetry: Symmetry,
+    config: IcpConfig,
+) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
+    """A pose from an earlier frame, ``(R (3, 3), t (3,))``, refined onto this scene as a search candidate
+    is (coarse-to-fine ICP, then the depth test over the crop the search would have judged).
+
+    Why: in a bin seen frame after frame most parts have not moved, and one refinement from where a part
+    was costs a few percent of searching it again; the depth test says whether it is still there.
+
+    Returns:
+        ``(R, t, refinement, support)`` as :func:`refine_search`, or None when too few scene points lie
+        near the pose to judge it.
+    """
+    judged = _judged_crop(scene, np.asarray(t, dtype=np.float64), diameter_m, config)
+    if judged is None:
+        return None
+    _, rays, tolerance = judged
+    return _refine_and_judge(scene, R, t, rays, tolerance, surface, diameter_m, symmetry, _unleashed(config))
 
 
 def search_and_refine(

@@ -407,6 +407,18 @@ class PostprocessConfig:
             sweep_alternative_refine_ratio_test_mixed_20.json``): AP 0.738 at 0.5, 0.718 at 0.8, against
             0.720 at 0 (the recipe's eval run), at 15.9 / 14.3 / 18.5 s per bin (mean; not one run);
             test_single 0.797 at 0.5 vs 0.801 at 0 (bunny 0.934 vs 0.953), 7.0 vs 9.4 s median per bin.
+        track_radius_factor: a pose of an earlier frame (:attr:`EstimateOptions.priors`) is tried for a
+            detected instance of its class (or of one of the instance's alternative classes) whose network
+            centre lies within this radius of the network centre the pose was found for; nearest pairs
+            first, each prior and each instance in one pair at most.
+        track_keep_ratio: a prior refined onto the new frame is kept, and the instance not searched, when
+            it scores at least this fraction of the score the search gave that part; below, the part
+            moved, was picked or covered, and it is searched again.
+        track_max_frames: a part carried over this many frames in a row is searched again, which bounds
+            how long a pose can drift from what a new search would find.
+        track_min_score: a part whose search scored below this (a pose the search could not explain
+            well: a buried part, or none) is carried over one frame at most, then searched again, so that
+            a part a pick uncovers there is found within two frames rather than ``track_max_frames``.
         icp: :class:`IcpConfig`.
     """
 
@@ -427,6 +439,10 @@ class PostprocessConfig:
     alternative_choice: str = "refined"
     alternative_refine_ratio: float = 0.5
     alternative_skip_fraction: float = 0.0
+    track_radius_factor: float = 0.3
+    track_keep_ratio: float = 0.9
+    track_max_frames: int = 10
+    track_min_score: float = 0.5
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
@@ -442,6 +458,14 @@ class PostprocessConfig:
             raise ValueError(
                 f"alternative_refine_ratio must lie in [0, 1], got {self.alternative_refine_ratio}"
             )
+        if self.track_radius_factor <= 0:
+            raise ValueError(f"track_radius_factor must be positive, got {self.track_radius_factor}")
+        if not 0.0 < self.track_keep_ratio <= 1.0:
+            raise ValueError(f"track_keep_ratio must lie in (0, 1], got {self.track_keep_ratio}")
+        if self.track_max_frames < 0:
+            raise ValueError(f"track_max_frames must be >= 0, got {self.track_max_frames}")
+        if not 0.0 <= self.track_min_score <= 1.0:
+            raise ValueError(f"track_min_score must lie in [0, 1], got {self.track_min_score}")
         if self.bandwidth_factor <= 0:
             raise ValueError(f"bandwidth_factor must be positive, got {self.bandwidth_factor}")
         if self.passes < 1:
@@ -471,6 +495,11 @@ class EstimateOptions:
             ``min_score``: the parts a robot picks next in a fraction of the time of searching every
             instance. They need not be the best ``max_instances`` of the whole frame. Needs
             ``max_instances``; without the search (``icp`` off or no search starts) it changes nothing.
+        priors: optional :attr:`EstimateResult.priors` of an earlier frame of the same camera: an
+            instance detected where one of them was is first refined from its pose and keeps it,
+            unsearched, while the depth data still confirms it (:attr:`PostprocessConfig.track_keep_ratio`).
+            A static bin seen frame after frame is then searched once. Used only with the search (see
+            ``stop_early``).
     """
 
     roi: Any = None
@@ -481,6 +510,7 @@ class EstimateOptions:
     max_depth: float | None = None
     min_score: float | None = None
     stop_early: bool = False
+    priors: Sequence[PosePrior] | None = None
 
 
 @dataclass(frozen=True)
@@ -519,6 +549,8 @@ class Instance:
         visibility: mean predicted visibility (0..1) of the instance's points.
         support: number of sampled points that voted for the instance.
         refinement: :class:`Refinement`.
+        track: :class:`Track` for a pose carried over from an earlier frame (:attr:`EstimateOptions.priors`);
+            None for a pose found in this frame.
     """
 
     class_name: str
@@ -529,6 +561,12 @@ class Instance:
     visibility: float
     support: int
     refinement: Refinement = NO_REFINEMENT
+    track: Track | None = None
+
+    @property
+    def tracked(self) -> bool:
+        """Whether the pose was carried over from an earlier frame and verified on this one."""
+        return self.track is not None
 
     def matrix(self) -> np.ndarray:
         """(4, 4) ``T_camera_object``."""
@@ -544,6 +582,75 @@ class Instance:
 
 
 @dataclass(frozen=True)
+class Track:
+    """How an instance's pose was carried over from earlier frames.
+
+    Attributes:
+        searched_score: the score the pose search gave the part when it was last searched, which the
+            carried pose was kept against.
+        frames: frames in a row it has been carried over (1: found by the search in the previous frame).
+    """
+
+    searched_score: float
+    frames: int
+
+
+@dataclass(frozen=True, eq=False)
+class PosePrior:
+    """What the pose search found for one detected instance, kept to track it in the next frame of the same
+    camera (:attr:`EstimateResult.priors`, :attr:`EstimateOptions.priors`).
+
+    Attributes:
+        class_name: the class the pose is of.
+        R: (3, 3), t: (3,) the pose found, ``T_camera_object``.
+        detected_t: (3,) the network's centre of the instance the pose was found for: the next frame's
+            instances are matched to priors by their network centres, which stay put with the part
+            wherever the search moved its pose (and two instances of one part keep their own priors).
+        searched_score: the score the pose search gave the part when it was last searched. A tracked pose
+            is kept against this, not against the previous frame's score, so small losses cannot add up
+            frame after frame.
+        tracked_frames: frames in a row the pose has been carried over since that search
+            (:attr:`PostprocessConfig.track_max_frames`).
+    """
+
+    class_name: str
+    R: np.ndarray
+    t: np.ndarray
+    detected_t: np.ndarray
+    searched_score: float
+    tracked_frames: int = 0
+
+    def __post_init__(self) -> None:
+        R, t, c = (np.asarray(v, dtype=np.float64) for v in (self.R, self.t, self.detected_t))
+        if R.shape != (3, 3) or t.shape != (3,) or c.shape != (3,):
+            raise ValueError(
+                f"a prior's R must have shape (3, 3), t and detected_t (3,), got {R.shape}, {t.shape} and "
+                f"{c.shape}"
+            )
+        if not all(np.all(np.isfinite(v)) for v in (R, t, c)):
+            raise ValueError(f"a prior of class {self.class_name!r} has non-finite values")
+        # A prior's pose may come back unrefined (ICP lacking points): it must be a rotation already.
+        if not (np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.linalg.det(R) > 0):
+            raise ValueError(f"a prior's R is not a rotation (R R^T = I, det R = +1): {R.tolist()}")
+        try:
+            score = float(self.searched_score)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"a prior's searched_score must be a number, got {self.searched_score!r}"
+            ) from None
+        if not 0.0 <= score <= 1.0:
+            raise ValueError(f"a prior's searched_score must lie in [0, 1], got {self.searched_score!r}")
+        frames = self.tracked_frames
+        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 0:
+            raise ValueError(f"a prior's tracked_frames must be a non-negative integer, got {frames!r}")
+        object.__setattr__(self, "R", R)
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "detected_t", c)
+        object.__setattr__(self, "searched_score", score)
+        object.__setattr__(self, "tracked_frames", int(frames))
+
+
+@dataclass(frozen=True)
 class EstimateResult:
     """Result of one cloud.
 
@@ -553,6 +660,9 @@ class EstimateResult:
             batch, ``inference`` is the time of the whole batch (one network call).
         frame_id: from :class:`EstimateOptions`.
         n_points_input: points received; ``n_points_used``: points left after cleaning and crops.
+        priors: what the pose search found for each instance it searched or tracked, also those merged
+            into another or below the request's score or count: pass them as the next frame's
+            :attr:`EstimateOptions.priors` to track the parts (empty without the search).
     """
 
     instances: list[Instance]
@@ -560,3 +670,4 @@ class EstimateResult:
     frame_id: str = "camera"
     n_points_input: int = 0
     n_points_used: int = 0
+    priors: list[PosePrior] = field(default_factory=list)

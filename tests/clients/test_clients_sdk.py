@@ -273,6 +273,35 @@ def test_stream_yields_every_answered_frame(url, api_key, scene) -> None:
     assert not by_id["bad"].ok and "too few points" in str(by_id["bad"].error)
 
 
+@pytest.mark.parametrize("track", [None, False])
+def test_a_grpc_stream_tracks_a_static_camera(url, api_key, scene, track) -> None:
+    """Over gRPC a frame after the first starts from the stream's last poses (the server's default) and
+    its detections say they were tracked, unless the stream asks not to track; over HTTP every frame is
+    searched anew."""
+    answered: queue.Queue = queue.Queue()
+
+    def one_at_a_time():
+        yield scene.points
+        answered.get(timeout=60)
+        yield scene.points
+
+    with PoseClient(url, api_key=api_key) as client:
+        results = []
+        for r in client.stream(one_at_a_time(), frame_id="cam", track=track):
+            results.append(r)
+            answered.put(r)
+    assert len(results) == 2 and all(r.ok for r in results)
+    first, second = (r.result.detections for r in results)
+    assert first and len(second) == len(first) and not any(d.tracked for d in first)
+    expect = url.startswith("grpc://") and track is None
+    assert all(d.tracked == expect for d in second)
+    with (
+        PoseClient(url, api_key=api_key) as client,
+        pytest.raises(ValueError, match="track must be True, False or None, got 'yes'"),
+    ):
+        list(client.stream([scene.points], track="yes"))  # type: ignore[arg-type]
+
+
 def test_grpc_stream_drops_frames_under_backpressure(urls, api_key, scene) -> None:
     with PoseClient(urls["grpc"], api_key=api_key) as client:
         results = list(client.stream([(str(i), scene.points) for i in range(8)]))

@@ -35,15 +35,26 @@ def test_short_episode_with_the_trained_model(tmp_path: Path) -> None:
 
     server = start_server(SHIPPED_MODEL, tmp_path / "serve.log", timeout=180)
     try:
-        with PoseClient(server.url, timeout=120) as client:
+        # The captures go over one gRPC stream, so the service tracks the parts from pick to pick.
+        with PoseClient(f"grpc://{server.grpc_target}", timeout=120) as client:
             report = run_episode(
-                ServicePoses(client), tmp_path / "out", DemoConfig(picks=3, seed=1, n_parts=(8, 8))
+                ServicePoses(client, stream=True),
+                tmp_path / "out",
+                DemoConfig(picks=3, seed=1, n_parts=(8, 8)),
             )
+        with (
+            PoseClient(server.url) as client,
+            pytest.raises(ValueError, match="needs a grpc:// pose service"),
+        ):
+            ServicePoses(client, stream=True)
     finally:
         server.stop()
     assert report["mode"] == MODE_SERVICE
     assert report["parts_in_tote"] >= report["successes"]
-    assert all(d["perception_latency_ms"] > 0 and d["server_time_ms"] > 0 for d in report["picks_detail"])
+    detail = report["picks_detail"]
+    assert all(d["perception_latency_ms"] > 0 and d["server_time_ms"] > 0 for d in detail)
+    # After a pick, the parts that did not move are tracked rather than searched again.
+    assert sum(d["detections_tracked"] for d in detail[1:]) > 0 or len(detail) <= 1, detail
     # How many picks are feasible and succeed depends on the poses the model returns.
     require(
         report["picks"] >= 2

@@ -69,6 +69,8 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
     assert t["one_client"]["errors"] == t["concurrent"]["errors"] == 0 and t["speedup"] > 0
     assert report["stream"]["frames"] == 4 and report["stream"]["errors"] == 0
     assert report["stream"]["answered"] >= 1
+    # Without the pose search nothing is tracked (every frame has the camera's one frame_id).
+    assert report["stream"]["tracked_fraction"] == 0.0
 
 
 def test_bench_refuses_bad_arguments_and_an_unreachable_server() -> None:

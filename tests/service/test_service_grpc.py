@@ -223,6 +223,11 @@ def test_health_and_reflection(server) -> None:
             "stop_early needs max_instances",
         ),
         (
+            cloud_request(SCENE.points, options=pb.EstimateOptions(track=True)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "options.track is a StreamPoses option",
+        ),
+        (
             cloud_request(np.zeros((MAX_POINTS + 1, 3))),
             grpc.StatusCode.RESOURCE_EXHAUSTED,
             "exceed the limit",
@@ -261,6 +266,7 @@ def test_health_and_reflection(server) -> None:
         "unknown class",
         "max_instances 0",
         "stop_early without max_instances",
+        "track on a unary call",
         "too many points",
         "no intrinsics",
         "no encoding",
@@ -304,6 +310,60 @@ def test_stream_lock_step_answers_every_frame(stub) -> None:
     good = [r for i, r in enumerate(got) if i != 10]
     assert all(r.WhichOneof("outcome") == "result" for r in good)
     assert len({tuple(detections(r.result)) for r in good}) == 1  # the same frame, the same answer
+
+
+def lock_step(stub, frames: list) -> list:  # type: ignore[type-arg]
+    """The replies of one stream that sends each frame once the previous one is answered."""
+    replies: queue.Queue = queue.Queue()
+
+    def requests():
+        for i, frame in enumerate(frames):
+            yield frame
+            if i < len(frames) - 1:
+                replies.get(timeout=120)
+
+    got = []
+    for reply in stub.StreamPoses(requests(), timeout=300):
+        got.append(reply)
+        replies.put(reply)
+    return got
+
+
+def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
+    """With the pose search, a stream's frames after the first start from the previous answer's poses for
+    the same frame_id: the parts that stayed put are marked tracked, in the poses of the first frame (a
+    part its search scored below 0.5 for, one frame at most); a frame of another camera (frame_id) starts
+    anew; ``track=false`` searches every frame."""
+    search = pb.EstimateOptions(icp=True)
+
+    def frame(frame_id: str, options: pb.EstimateOptions = search) -> pb.EstimatePosesRequest:
+        return cloud_request(SCENE.points, frame_id=frame_id, options=options)
+
+    got = lock_step(stub, [frame("cam"), frame("cam"), frame("other"), frame("cam")])
+    assert all(r.WhichOneof("outcome") == "result" for r in got)
+    first, again, other, third = (r.result.detections for r in got)
+    assert len(first) >= 2 and not any(d.tracked for d in first)
+    assert not any(d.tracked for d in other)
+    well = sum(d.score >= 0.5 for d in first)
+    assert well >= 2
+    # The second frame carries every part over; the fourth (the third of "cam") only those whose search
+    # scored at least 0.5: one scoring lower is searched again after one tracked frame.
+    assert len(again) == len(first) and all(d.tracked for d in again)
+    assert sum(d.tracked for d in third) == well and all(d.tracked for d in third if d.score >= 0.5)
+    for tracked in (again, third):
+        # The parts found well stay where the first frame found them (a poorly explained one may slide).
+        for d in (d for d in tracked if d.score >= 0.5):
+            position = np.array([d.position.x, d.position.y, d.position.z])
+            nearest = min(
+                first, key=lambda f: np.linalg.norm(position - [f.position.x, f.position.y, f.position.z])
+            )
+            assert nearest.class_name == d.class_name and d.score >= 0.9 * nearest.score
+            assert np.allclose(d.matrix, nearest.matrix, atol=2e-3), (d.matrix, nearest.matrix)
+        assert sum(d.score >= 0.5 for d in tracked) == well
+    untracked = pb.EstimateOptions(icp=True, track=False)
+    got = lock_step(stub, [frame("cam", untracked), frame("cam", untracked)])
+    assert [len(r.result.detections) for r in got] == [len(first)] * 2
+    assert not any(d.tracked for r in got for d in r.result.detections)
 
 
 def test_stream_of_one_process_estimates_one_frame_at_a_time(stub, server) -> None:

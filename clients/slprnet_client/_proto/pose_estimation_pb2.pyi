@@ -89,7 +89,7 @@ class Box(_message.Message):
     def __init__(self, min: _Optional[_Union[Vector3, _Mapping]] = ..., max: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
 
 class EstimateOptions(_message.Message):
-    __slots__ = ("roi", "classes", "max_instances", "icp", "max_depth", "min_score", "stop_early")
+    __slots__ = ("roi", "classes", "max_instances", "icp", "max_depth", "min_score", "stop_early", "track")
     ROI_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     MAX_INSTANCES_FIELD_NUMBER: _ClassVar[int]
@@ -97,6 +97,7 @@ class EstimateOptions(_message.Message):
     MAX_DEPTH_FIELD_NUMBER: _ClassVar[int]
     MIN_SCORE_FIELD_NUMBER: _ClassVar[int]
     STOP_EARLY_FIELD_NUMBER: _ClassVar[int]
+    TRACK_FIELD_NUMBER: _ClassVar[int]
     roi: Box
     classes: _containers.RepeatedScalarFieldContainer[str]
     max_instances: int
@@ -104,7 +105,8 @@ class EstimateOptions(_message.Message):
     max_depth: float
     min_score: float
     stop_early: bool
-    def __init__(self, roi: _Optional[_Union[Box, _Mapping]] = ..., classes: _Optional[_Iterable[str]] = ..., max_instances: _Optional[int] = ..., icp: _Optional[bool] = ..., max_depth: _Optional[float] = ..., min_score: _Optional[float] = ..., stop_early: _Optional[bool] = ...) -> None: ...
+    track: bool
+    def __init__(self, roi: _Optional[_Union[Box, _Mapping]] = ..., classes: _Optional[_Iterable[str]] = ..., max_instances: _Optional[int] = ..., icp: _Optional[bool] = ..., max_depth: _Optional[float] = ..., min_score: _Optional[float] = ..., stop_early: _Optional[bool] = ..., track: _Optional[bool] = ...) -> None: ...
 
 class EstimatePosesRequest(_message.Message):
     __slots__ = ("cloud", "depth", "options", "frame_id")
@@ -131,7 +133,7 @@ class Refinement(_message.Message):
     def __init__(self, method: _Optional[str] = ..., fitness: _Optional[float] = ..., inlier_rmse_m: _Optional[float] = ..., converged: _Optional[bool] = ...) -> None: ...
 
 class Detection(_message.Message):
-    __slots__ = ("id", "class_name", "score", "visibility", "position", "orientation", "matrix", "refinement", "support")
+    __slots__ = ("id", "class_name", "score", "visibility", "position", "orientation", "matrix", "refinement", "support", "tracked")
     ID_FIELD_NUMBER: _ClassVar[int]
     CLASS_NAME_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
@@ -141,6 +143,7 @@ class Detection(_message.Message):
     MATRIX_FIELD_NUMBER: _ClassVar[int]
     REFINEMENT_FIELD_NUMBER: _ClassVar[int]
     SUPPORT_FIELD_NUMBER: _ClassVar[int]
+    TRACKED_FIELD_NUMBER: _ClassVar[int]
     id: int
     class_name: str
     score: float
@@ -150,7 +153,8 @@ class Detection(_message.Message):
     matrix: _containers.RepeatedScalarFieldContainer[float]
     refinement: Refinement
     support: int
-    def __init__(self, id: _Optional[int] = ..., class_name: _Optional[str] = ..., score: _Optional[float] = ..., visibility: _Optional[float] = ..., position: _Optional[_Union[Vector3, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., matrix: _Optional[_Iterable[float]] = ..., refinement: _Optional[_Union[Refinement, _Mapping]] = ..., support: _Optional[int] = ...) -> None: ...
+    tracked: bool
+    def __init__(self, id: _Optional[int] = ..., class_name: _Optional[str] = ..., score: _Optional[float] = ..., visibility: _Optional[float] = ..., position: _Optional[_Union[Vector3, _Mapping]] = ..., orientation: _Optional[_Union[Quaternion, _Mapping]] = ..., matrix: _Optional[_Iterable[float]] = ..., refinement: _Optional[_Union[Refinement, _Mapping]] = ..., support: _Optional[int] = ..., tracked: _Optional[bool] = ...) -> None: ...
 
 class ModelRef(_message.Message):
     __slots__ = ("name", "version")
