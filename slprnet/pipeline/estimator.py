@@ -423,20 +423,21 @@ class PoseEstimator:
         A prior of the instance's class or of one of its alternative classes whose network centre lies
         within ``track_radius_factor`` diameters of the instance's (the network's); nearest pairs first,
         each prior and each instance in one pair at most.
-        Priors carried over ``track_max_frames`` frames already (one frame, for those whose search
-        scored below ``track_min_score``) are not used.
+        Priors carried over ``track_max_frames`` frames already are not used, nor one whose search scored
+        below ``track_min_score`` for an instance the network now sees more of (``track_visibility_rise``).
         """
+        config = self.config
         pairs: list[tuple[float, int, int, int]] = []
         for p, prior in enumerate(priors):
-            low = prior.searched_score < self.config.track_min_score
-            if prior.tracked_frames >= (
-                min(1, self.config.track_max_frames) if low else self.config.track_max_frames
-            ):
+            if prior.tracked_frames >= config.track_max_frames:
                 continue
+            low = prior.searched_score < config.track_min_score
             index = self.model_info.class_index(prior.class_name)
-            radius = self.config.track_radius_factor * self.classes[index - 1].diameter_m
+            radius = config.track_radius_factor * self.classes[index - 1].diameter_m
             for i, (inst, others) in enumerate(zip(instances, alternatives, strict=True)):
                 if index != inst.class_index and index not in others:
+                    continue
+                if low and inst.visibility > prior.detected_visibility + config.track_visibility_rise:
                     continue
                 distance = float(np.linalg.norm(prior.detected_t - inst.t))
                 if distance <= radius:
@@ -607,6 +608,7 @@ class PoseEstimator:
                 found.R,
                 found.t,
                 detected.t,
+                detected.visibility,
                 found.score if found.track is None else found.track.searched_score,
                 0 if found.track is None else found.track.frames,
             )

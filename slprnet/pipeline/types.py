@@ -416,9 +416,11 @@ class PostprocessConfig:
             moved, was picked or covered, and it is searched again.
         track_max_frames: a part carried over this many frames in a row is searched again, which bounds
             how long a pose can drift from what a new search would find.
-        track_min_score: a part whose search scored below this (a pose the search could not explain
-            well: a buried part, or none) is carried over one frame at most, then searched again, so that
-            a part a pick uncovers there is found within two frames rather than ``track_max_frames``.
+        track_min_score, track_visibility_rise: a part whose search scored below ``track_min_score`` (a
+            pose the search could not explain well: a buried part, or none) is searched again as soon as
+            the network sees more of it than in the frame before (its mean predicted visibility rose by more
+            than ``track_visibility_rise``): a part a pick uncovers is searched in the next frame, not only
+            after ``track_max_frames``, while parts that stay buried are not searched frame after frame.
         icp: :class:`IcpConfig`.
     """
 
@@ -443,6 +445,7 @@ class PostprocessConfig:
     track_keep_ratio: float = 0.9
     track_max_frames: int = 10
     track_min_score: float = 0.5
+    track_visibility_rise: float = 0.15
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
@@ -466,6 +469,8 @@ class PostprocessConfig:
             raise ValueError(f"track_max_frames must be >= 0, got {self.track_max_frames}")
         if not 0.0 <= self.track_min_score <= 1.0:
             raise ValueError(f"track_min_score must lie in [0, 1], got {self.track_min_score}")
+        if not 0.0 <= self.track_visibility_rise <= 1.0:
+            raise ValueError(f"track_visibility_rise must lie in [0, 1], got {self.track_visibility_rise}")
         if self.bandwidth_factor <= 0:
             raise ValueError(f"bandwidth_factor must be positive, got {self.bandwidth_factor}")
         if self.passes < 1:
@@ -606,6 +611,8 @@ class PosePrior:
         detected_t: (3,) the network's centre of the instance the pose was found for: the next frame's
             instances are matched to priors by their network centres, which stay put with the part
             wherever the search moved its pose (and two instances of one part keep their own priors).
+        detected_visibility: the network's mean predicted visibility of that instance (0..1), to tell a
+            part that was uncovered since (:attr:`PostprocessConfig.track_visibility_rise`).
         searched_score: the score the pose search gave the part when it was last searched. A tracked pose
             is kept against this, not against the previous frame's score, so small losses cannot add up
             frame after frame.
@@ -617,6 +624,7 @@ class PosePrior:
     R: np.ndarray
     t: np.ndarray
     detected_t: np.ndarray
+    detected_visibility: float
     searched_score: float
     tracked_frames: int = 0
 
@@ -632,21 +640,21 @@ class PosePrior:
         # A prior's pose may come back unrefined (ICP lacking points): it must be a rotation already.
         if not (np.allclose(R @ R.T, np.eye(3), atol=1e-5) and np.linalg.det(R) > 0):
             raise ValueError(f"a prior's R is not a rotation (R R^T = I, det R = +1): {R.tolist()}")
-        try:
-            score = float(self.searched_score)
-        except (TypeError, ValueError):
-            raise ValueError(
-                f"a prior's searched_score must be a number, got {self.searched_score!r}"
-            ) from None
-        if not 0.0 <= score <= 1.0:
-            raise ValueError(f"a prior's searched_score must lie in [0, 1], got {self.searched_score!r}")
+        for name in ("detected_visibility", "searched_score"):
+            value = getattr(self, name)
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"a prior's {name} must be a number, got {value!r}") from None
+            if not 0.0 <= number <= 1.0:
+                raise ValueError(f"a prior's {name} must lie in [0, 1], got {value!r}")
+            object.__setattr__(self, name, number)
         frames = self.tracked_frames
         if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 0:
             raise ValueError(f"a prior's tracked_frames must be a non-negative integer, got {frames!r}")
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "detected_t", c)
-        object.__setattr__(self, "searched_score", score)
         object.__setattr__(self, "tracked_frames", int(frames))
 
 

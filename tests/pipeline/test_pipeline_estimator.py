@@ -389,6 +389,7 @@ def test_priors_track_parts_that_stayed_and_search_the_rest(scene, monkeypatch: 
     for prior in first.priors:  # each prior is one of the poses found, for one network instance
         assert min(np.linalg.norm(prior.t - i.t) for i in first.instances) < 1e-3
         assert prior.tracked_frames == 0 and np.linalg.norm(prior.detected_t - prior.t) < 0.05
+        assert 0.0 < prior.detected_visibility <= 1.0
 
     def estimate(given: list[PosePrior]):  # type: ignore[no-untyped-def]
         searched.clear()
@@ -437,28 +438,34 @@ def test_priors_track_parts_that_stayed_and_search_the_rest(scene, monkeypatch: 
     with pytest.raises(ValueError, match=r"priors must be PosePrior values, got tuple"):
         est.estimate(pts, EstimateOptions(priors=[("bunny", np.eye(3), np.zeros(3), 1.0)]))  # type: ignore[list-item]
     with pytest.raises(ValueError, match=r"t and detected_t \(3,\), got \(3, 3\), \(3,\) and \(2,\)"):
-        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(2), 1.0)
+        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(2), 0.5, 1.0)
     with pytest.raises(ValueError, match=r"non-finite"):
-        PosePrior("bunny", np.eye(3), np.array([0.0, np.nan, 0.6]), np.zeros(3), 1.0)
+        PosePrior("bunny", np.eye(3), np.array([0.0, np.nan, 0.6]), np.zeros(3), 0.5, 1.0)
     with pytest.raises(ValueError, match=r"track_keep_ratio must lie in \(0, 1\], got 1.5"):
         PostprocessConfig(track_keep_ratio=1.5)
     with pytest.raises(ValueError, match=r"R is not a rotation"):
-        PosePrior("bunny", 2 * np.eye(3), np.zeros(3), np.zeros(3), 1.0)
+        PosePrior("bunny", 2 * np.eye(3), np.zeros(3), np.zeros(3), 0.5, 1.0)
     with pytest.raises(ValueError, match=r"searched_score must lie in \[0, 1\], got 1.5"):
-        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 1.5)
+        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 0.5, 1.5)
     with pytest.raises(ValueError, match=r"tracked_frames must be a non-negative integer, got 1.5"):
-        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 1.0, 1.5)  # type: ignore[arg-type]
+        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 0.5, 1.0, 1.5)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"priors must be a list of PosePrior values, got generator"):
         est.estimate(pts, EstimateOptions(priors=(p for p in first.priors)))  # type: ignore[arg-type]
-    # A part its search scored low for is carried over one frame at most (then searched again).
+    # A part its search scored low for is searched again once the network sees more of it (uncovered),
+    # and tracked while it does not.
     low, _ = make(scene, rotation_off_deg=120.0, track_min_score=0.999)
-    found = low.estimate(pts, EstimateOptions(priors=first.priors)).instances
-    assert all(i.tracked for i in found)
     searched.clear()
-    found = low.estimate(
-        pts, EstimateOptions(priors=[dataclasses.replace(p, tracked_frames=1) for p in first.priors])
-    ).instances
+    found = low.estimate(pts, EstimateOptions(priors=first.priors)).instances
+    assert all(i.tracked for i in found) and not searched
+    assert all(p.detected_visibility > 0.15 for p in first.priors)
+    hidden = [dataclasses.replace(p, detected_visibility=0.0) for p in first.priors]
+    found = low.estimate(pts, EstimateOptions(priors=hidden)).instances
     assert not any(i.tracked for i in found) and len(searched) == len(first.priors)
+    # A part that scored well is tracked however much more of it the network sees.
+    searched.clear()
+    assert (
+        all(i.tracked for i in est.estimate(pts, EstimateOptions(priors=hidden)).instances) and not searched
+    )
     # Without the search nothing is tracked and no priors are left.
     plain = est.estimate(pts, EstimateOptions(icp=False, priors=first.priors))
     assert plain.priors == [] and not any(i.tracked for i in plain.instances)

@@ -331,9 +331,8 @@ def lock_step(stub, frames: list) -> list:  # type: ignore[type-arg]
 
 def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
     """With the pose search, a stream's frames after the first start from the previous answer's poses for
-    the same frame_id: the parts that stayed put are marked tracked, in the poses of the first frame (a
-    part its search scored below 0.5 for, one frame at most); a frame of another camera (frame_id) starts
-    anew; ``track=false`` searches every frame."""
+    the same frame_id: the parts that stayed put are marked tracked, in the poses of the first frame; a
+    frame of another camera (frame_id) starts anew; ``track=false`` searches every frame."""
     search = pb.EstimateOptions(icp=True)
 
     def frame(frame_id: str, options: pb.EstimateOptions = search) -> pb.EstimatePosesRequest:
@@ -346,11 +345,8 @@ def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
     assert not any(d.tracked for d in other)
     well = sum(d.score >= 0.5 for d in first)
     assert well >= 2
-    # The second frame carries every part over; the fourth (the third of "cam") only those whose search
-    # scored at least 0.5: one scoring lower is searched again after one tracked frame.
-    assert len(again) == len(first) and all(d.tracked for d in again)
-    assert sum(d.tracked for d in third) == well and all(d.tracked for d in third if d.score >= 0.5)
     for tracked in (again, third):
+        assert len(tracked) == len(first) and all(d.tracked for d in tracked)
         # The parts found well stay where the first frame found them (a poorly explained one may slide).
         for d in (d for d in tracked if d.score >= 0.5):
             position = np.array([d.position.x, d.position.y, d.position.z])
@@ -364,6 +360,22 @@ def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
     got = lock_step(stub, [frame("cam", untracked), frame("cam", untracked)])
     assert [len(r.result.detections) for r in got] == [len(first)] * 2
     assert not any(d.tracked for r in got for d in r.result.detections)
+
+
+def test_stream_tracking_setting_is_the_default_a_frame_overrides(tmp_path, transport_model) -> None:
+    """``SLPRNET_STREAM_TRACKING=false``: a stream's frames are searched anew unless a frame asks to track."""
+    with running_server(transport_model, tmp_path / "untracked.log", stream_tracking="false") as server:
+        channel, stub = grpc_stub(server.grpc_target)
+        with channel:
+            plain, asked = pb.EstimateOptions(icp=True), pb.EstimateOptions(icp=True, track=True)
+            got = lock_step(
+                stub, [cloud_request(SCENE.points, frame_id="cam", options=o) for o in (plain, plain)]
+            )
+            assert got[1].result.detections and not any(d.tracked for d in got[1].result.detections)
+            got = lock_step(
+                stub, [cloud_request(SCENE.points, frame_id="cam", options=o) for o in (asked, asked)]
+            )
+            assert any(d.tracked for d in got[1].result.detections)
 
 
 def test_stream_of_one_process_estimates_one_frame_at_a_time(stub, server) -> None:
