@@ -421,6 +421,9 @@ def run_episode(
                 # With ServicePoses(stream=True): detections carried over from the last capture.
                 "detections_tracked": sum(bool(d.get("tracked")) for d in seen.detections),
                 "detections": len(seen.detections),
+                "target_tracked": None
+                if target_det is None
+                else bool(seen.detections[target_det].get("tracked")),
                 "server_time_ms": None if seen.server_ms is None else round(seen.server_ms, 1),
                 "fingers_closed_on_part": result.closed_on_part,
                 "part_lifted": result.lifted,

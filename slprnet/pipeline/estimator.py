@@ -75,6 +75,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 Runner = Callable[[np.ndarray], Mapping[str, np.ndarray]]
+# One instance's work in the pose search: the network's instance, its alternative classes, and the prior
+# (with its class index) it is first tracked from.
+_SearchJob = tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None]
 
 
 class ModelOutputError(RuntimeError):
@@ -528,9 +531,7 @@ class PoseEstimator:
                 return None
             return kept.replace(track=Track(prior.searched_score, prior.tracked_frames + 1))
 
-        def search_one(
-            job: tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None],
-        ) -> Instance | None:
+        def search_one(job: _SearchJob) -> Instance | None:
             inst, others, match = job
             if match is not None:
                 tracked = track(inst, *match)
@@ -582,7 +583,7 @@ class PoseEstimator:
         # (network instance, what the search or tracking made of it), every instance searched.
         done: list[tuple[Instance, Instance]] = []
 
-        def run(wave: list[tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None]]) -> None:
+        def run(wave: list[_SearchJob]) -> None:
             results = self.workers.map(search_one, wave)
             done.extend((job[0], found) for job, found in zip(wave, results, strict=True) if found)
 

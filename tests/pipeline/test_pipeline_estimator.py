@@ -112,6 +112,23 @@ def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, *
     return PoseEstimator(runner, info, objects, PostprocessConfig(**config), workers=workers), runner
 
 
+@pytest.fixture
+def searched(monkeypatch: pytest.MonkeyPatch) -> list[np.ndarray]:
+    """The centres the pose search is run from, as the estimator calls it (the real search runs; each call
+    is only recorded)."""
+    from slprnet.pipeline import estimator as estimator_module
+
+    calls: list[np.ndarray] = []
+    search = estimator_module.search_instance
+
+    def counted(scene_cloud, R, t, *args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(np.array(t))
+        return search(scene_cloud, R, t, *args, **kwargs)
+
+    monkeypatch.setattr(estimator_module, "search_instance", counted)
+    return calls
+
+
 def match(instances, truth):
     """For each true instance, the found instance nearest to it and its translation / rotation errors."""
     out = []
@@ -304,22 +321,12 @@ def test_alternative_skip_fraction_skips_alternatives_of_a_settled_part(
 
 
 def test_stop_early_searches_the_network_order_until_enough_parts_are_found(
-    scene, monkeypatch: pytest.MonkeyPatch
+    scene, searched: list[np.ndarray], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """``stop_early``: the parts are searched in the network's order, a wave of workers at a time, until
     ``max_instances`` of them score at least ``min_score`` (the real search runs; it is only counted); the
     parts returned are the network's first ones, in their true poses; a threshold no part reaches searches
     them all."""
-    from slprnet.pipeline import estimator as estimator_module
-
-    searched: list[np.ndarray] = []
-    search = estimator_module.search_instance
-
-    def counted(scene_cloud, R, t, *args, **kwargs):  # type: ignore[no-untyped-def]
-        searched.append(np.array(t))
-        return search(scene_cloud, R, t, *args, **kwargs)
-
-    monkeypatch.setattr(estimator_module, "search_instance", counted)
     pts = scene[0].points
     _, truth, _, _ = scene
     one, _ = make(scene, rotation_off_deg=120.0, workers=1)
@@ -365,22 +372,13 @@ def test_stop_early_searches_the_network_order_until_enough_parts_are_found(
         one.estimate(pts, EstimateOptions(stop_early=True))
 
 
-def test_priors_track_parts_that_stayed_and_search_the_rest(scene, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_priors_track_parts_that_stayed_and_search_the_rest(scene, searched: list[np.ndarray]) -> None:
     """``EstimateResult.priors`` given back with the same scene (``EstimateOptions.priors``): every part is
     refined where it was and kept, none searched (the real search runs; it is only counted); a prior
     turned 120° (the part turned), one whose part is gone, one of another class, or one carried over
     ``track_max_frames`` times already is not kept: that part is searched and found in its true pose."""
-    from slprnet.pipeline import estimator as estimator_module
     from slprnet.pipeline.estimator import PosePrior, Track
 
-    searched: list[np.ndarray] = []
-    search = estimator_module.search_instance
-
-    def counted(scene_cloud, R, t, *args, **kwargs):  # type: ignore[no-untyped-def]
-        searched.append(np.array(t))
-        return search(scene_cloud, R, t, *args, **kwargs)
-
-    monkeypatch.setattr(estimator_module, "search_instance", counted)
     pts = scene[0].points
     est, _ = make(scene, rotation_off_deg=120.0, track_max_frames=3)
     first = est.estimate(pts)

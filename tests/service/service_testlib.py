@@ -361,6 +361,26 @@ def stream_when(stub, frames: list[tuple[object, object]], timeout: float = 120.
     return list(stub.StreamPoses(requests(), timeout=timeout))
 
 
+def stream_lock_step(stub, frames: list, timeout: float = 300.0, wait: float = 120.0) -> list:  # type: ignore[type-arg]
+    """The replies of one ``StreamPoses`` call that sends each frame once the one before is answered
+    (nothing is superseded), waiting up to ``wait`` seconds per reply."""
+    import queue
+
+    answered: queue.Queue[object] = queue.Queue()
+
+    def requests() -> Iterator[object]:
+        for i, frame in enumerate(frames):
+            yield frame
+            if i < len(frames) - 1:
+                answered.get(timeout=wait)
+
+    got = []
+    for reply in stub.StreamPoses(requests(), timeout=timeout):
+        got.append(reply)
+        answered.put(reply)
+    return got
+
+
 def slow_and_quick_frames(points: np.ndarray) -> tuple[object, object, object]:
     """A stream's frames for the frames-in-flight tests: a slow frame (ICP and the pose search, seconds
     here) and two quick ones (no ICP, tens of milliseconds), named ``slow``, ``quick1``, ``quick2``."""

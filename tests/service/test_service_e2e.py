@@ -9,13 +9,11 @@ required; "most" means at least 60 % of them.
 
 from __future__ import annotations
 
-import queue
-
 import httpx
 import numpy as np
 import pytest
 from model_floor import require
-from service_testlib import grpc_stub, npy_bytes, pcd_bytes, ply_bytes, png16_bytes
+from service_testlib import grpc_stub, npy_bytes, pcd_bytes, ply_bytes, png16_bytes, stream_lock_step
 
 from service.grpc_api.generated import pose_estimation_pb2 as pb
 
@@ -228,20 +226,9 @@ def test_grpc_stream_of_30_frames_matches_ground_truth(model_server, stream_scen
         part = s["class_names"][int(s["inst_class"][0]) - 1]
         options = pb.EstimateOptions(classes=[part])
         frames.append(pb.EstimatePosesRequest(depth=depth, options=options, frame_id=f"frame-{i:02d}"))
-    answered: queue.Queue = queue.Queue()
-
-    def requests():
-        for i, frame in enumerate(frames):
-            yield frame
-            if i < len(frames) - 1:
-                answered.get(timeout=120)
-
     channel, stub = grpc_stub(model_server.grpc_target)
-    got = []
     try:
-        for reply in stub.StreamPoses(requests(), timeout=600):
-            got.append(reply)
-            answered.put(reply)
+        got = stream_lock_step(stub, frames, timeout=600)
     finally:
         channel.close()
     assert [r.frame_id for r in got] == [f"frame-{i:02d}" for i in range(30)]

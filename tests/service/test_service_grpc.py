@@ -3,7 +3,6 @@ and the same detections as HTTP for the same input."""
 
 from __future__ import annotations
 
-import queue
 import threading
 
 import grpc
@@ -27,6 +26,7 @@ from service_testlib import (
     render_scene,
     running_server,
     slow_and_quick_frames,
+    stream_lock_step,
     stream_when,
 )
 
@@ -285,20 +285,9 @@ def test_bad_requests(stub, request_, code, fragment) -> None:
 def test_stream_lock_step_answers_every_frame(stub) -> None:
     """A client that waits for each reply gets all 30 frames answered, in order, none dropped; a bad frame
     gets an error reply and the stream goes on."""
-    replies: queue.Queue = queue.Queue()
     frames = [cloud_request(SCENE.points, frame_id=f"f{i:02d}") for i in range(30)]
     frames[10] = cloud_request(np.ones((2, 3)), frame_id="f10")
-
-    def requests():
-        for i, frame in enumerate(frames):
-            yield frame
-            if i < len(frames) - 1:
-                replies.get(timeout=60)  # wait for the reply to this frame before sending the next
-
-    got = []
-    for reply in stub.StreamPoses(requests(), timeout=120):
-        got.append(reply)
-        replies.put(reply)
+    got = stream_lock_step(stub, frames, timeout=120, wait=60)
     assert [r.frame_id for r in got] == [f"f{i:02d}" for i in range(30)]
     assert [r.frame_index for r in got] == list(range(30))
     assert got[-1].frames_received == 30 and got[-1].frames_dropped == 0
@@ -312,23 +301,6 @@ def test_stream_lock_step_answers_every_frame(stub) -> None:
     assert len({tuple(detections(r.result)) for r in good}) == 1  # the same frame, the same answer
 
 
-def lock_step(stub, frames: list) -> list:  # type: ignore[type-arg]
-    """The replies of one stream that sends each frame once the previous one is answered."""
-    replies: queue.Queue = queue.Queue()
-
-    def requests():
-        for i, frame in enumerate(frames):
-            yield frame
-            if i < len(frames) - 1:
-                replies.get(timeout=120)
-
-    got = []
-    for reply in stub.StreamPoses(requests(), timeout=300):
-        got.append(reply)
-        replies.put(reply)
-    return got
-
-
 def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
     """With the pose search, a stream's frames after the first start from the previous answer's poses for
     the same frame_id: the parts that stayed put are marked tracked, in the poses of the first frame; a
@@ -338,7 +310,7 @@ def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
     def frame(frame_id: str, options: pb.EstimateOptions = search) -> pb.EstimatePosesRequest:
         return cloud_request(SCENE.points, frame_id=frame_id, options=options)
 
-    got = lock_step(stub, [frame("cam"), frame("cam"), frame("other"), frame("cam")])
+    got = stream_lock_step(stub, [frame("cam"), frame("cam"), frame("other"), frame("cam")])
     assert all(r.WhichOneof("outcome") == "result" for r in got)
     first, again, other, third = (r.result.detections for r in got)
     assert len(first) >= 2 and not any(d.tracked for d in first)
@@ -357,7 +329,7 @@ def test_stream_tracks_the_parts_of_a_static_camera(stub) -> None:
             assert np.allclose(d.matrix, nearest.matrix, atol=2e-3), (d.matrix, nearest.matrix)
         assert sum(d.score >= 0.5 for d in tracked) == well
     untracked = pb.EstimateOptions(icp=True, track=False)
-    got = lock_step(stub, [frame("cam", untracked), frame("cam", untracked)])
+    got = stream_lock_step(stub, [frame("cam", untracked), frame("cam", untracked)])
     assert [len(r.result.detections) for r in got] == [len(first)] * 2
     assert not any(d.tracked for r in got for d in r.result.detections)
 
@@ -368,11 +340,11 @@ def test_stream_tracking_setting_is_the_default_a_frame_overrides(tmp_path, tran
         channel, stub = grpc_stub(server.grpc_target)
         with channel:
             plain, asked = pb.EstimateOptions(icp=True), pb.EstimateOptions(icp=True, track=True)
-            got = lock_step(
+            got = stream_lock_step(
                 stub, [cloud_request(SCENE.points, frame_id="cam", options=o) for o in (plain, plain)]
             )
             assert got[1].result.detections and not any(d.tracked for d in got[1].result.detections)
-            got = lock_step(
+            got = stream_lock_step(
                 stub, [cloud_request(SCENE.points, frame_id="cam", options=o) for o in (asked, asked)]
             )
             assert any(d.tracked for d in got[1].result.detections)
