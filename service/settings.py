@@ -11,7 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic import Field, PositiveFloat, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from slprnet.pipeline.parallel import available_cpus
@@ -94,6 +94,12 @@ class Settings(BaseSettings):
             as its network class confirms at least this share of the fit's visible side (0: always search
             them; 0.8 saved 7 % of the time of a mixed bin at the same AP, ``benchmarks/model/README.md``).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
+        pose_track_distance_factors: the ICP stages (correspondence distance x diameter, a JSON list in
+            the environment: ``SLPRNET_POSE_TRACK_DISTANCE_FACTORS='[0.2, 0.1, 0.05]'``) that refine a
+            tracked part's pose from the last frame's (:attr:`IcpConfig.track_distance_factors
+            <slprnet.pipeline.types.IcpConfig.track_distance_factors>`): the last stage alone by default;
+            a cell whose parts get nudged between frames by more than a centimetre can give the coarse
+            stages back, each a generalized ICP per tracked part.
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
             model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
             ``none``, or six comma-separated numbers ``xmin,ymin,zmin,xmax,ymax,zmax`` (camera frame,
@@ -135,6 +141,9 @@ class Settings(BaseSettings):
         default=PostprocessConfig().alternative_skip_fraction, ge=0.0, le=1.0
     )
     pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
+    pose_track_distance_factors: tuple[PositiveFloat, ...] = Field(
+        default=IcpConfig().track_distance_factors, min_length=1, max_length=8
+    )
     default_roi: str = "model"
 
     @field_validator("processes")

@@ -33,7 +33,7 @@ from pick_requests import correct
 
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.evaluation.runner import Detection, evaluate, objects_of_dataset
-from slprnet.pipeline.types import EstimateOptions, EstimateResult, PosePrior
+from slprnet.pipeline.types import EstimateOptions, EstimateResult, IcpConfig, PosePrior, PostprocessConfig
 from slprnet.scenes.shard import Scene, load_dataset
 
 PICK = {"max_instances": 1, "min_score": 0.5, "stop_early": True}
@@ -61,14 +61,25 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=20)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--track-distance-factors",
+        default=",".join(str(f) for f in IcpConfig().track_distance_factors),
+        help="ICP stages that refine a prior, x diameter, comma-separated (IcpConfig.track_distance_factors; "
+        "'0.2,0.1,0.05' are a search candidate's)",
+    )
     args = parser.parse_args()
+    try:
+        stages = tuple(float(f) for f in args.track_distance_factors.split(","))
+        config = PostprocessConfig(icp=IcpConfig(track_distance_factors=stages))
+    except ValueError as error:
+        parser.error(f"--track-distance-factors: {error}")
     dataset = load_dataset(args.data)
     n = min(args.scenes, len(dataset))
     if n < 2:
         parser.error("--scenes must be >= 2 (a bin's priors are tried on the next one)")
     names = dataset.object_names
     objects = objects_of_dataset(dataset)
-    estimator = load_estimator(args.model, threads=args.threads)
+    estimator = load_estimator(args.model, threads=args.threads, config=config)
 
     def estimate(
         scene: Scene, priors: list[PosePrior] | None, **options: Any
@@ -132,7 +143,8 @@ def main() -> None:
             f"median {row['median_seconds']:.2f} s/bin{pick}"
         )
     if args.out is not None:
-        args.out.write_text(json.dumps({"data": str(args.data), "scenes": n, "rows": rows}, indent=2) + "\n")
+        summary = {"data": str(args.data), "scenes": n, "track_distance_factors": list(stages), "rows": rows}
+        args.out.write_text(json.dumps(summary, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -71,6 +71,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 
 def _settings(args: argparse.Namespace) -> Any:
     from pydantic import ValidationError
+    from pydantic_settings import SettingsError
 
     from service.settings import Settings
 
@@ -87,6 +88,10 @@ def _settings(args: argparse.Namespace) -> Any:
             f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
         )
         raise CliError(f"invalid settings: {problems}") from None
+    except SettingsError as exc:
+        # An environment value a list setting cannot even be parsed from (pydantic-settings reads those
+        # as JSON) fails before validation, naming the field but not the fix.
+        raise CliError(f"invalid settings: {exc}: a list is JSON there, e.g. '[0.2, 0.1, 0.05]'") from None
 
 
 def _serve(args: argparse.Namespace) -> int:

@@ -573,7 +573,8 @@ def track_pose(
     config: IcpConfig,
 ) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
     """A pose from an earlier frame, ``(R (3, 3), t (3,))``, refined onto this scene as a search candidate
-    is (coarse-to-fine ICP, then the depth test over the crop the search would have judged).
+    is (ICP over the stages :attr:`IcpConfig.track_distance_factors`, then the depth test over the crop
+    the search would have judged).
 
     Why: in a bin seen frame after frame most parts have not moved, and one refinement from where a part
     was costs a few percent of searching it again; the depth test says whether it is still there.
@@ -586,7 +587,8 @@ def track_pose(
     if judged is None:
         return None
     _, rays, tolerance = judged
-    return _refine_and_judge(scene, R, t, rays, tolerance, surface, diameter_m, symmetry, _unleashed(config))
+    stages = replace(_unleashed(config), distance_factors=config.track_distance_factors)
+    return _refine_and_judge(scene, R, t, rays, tolerance, surface, diameter_m, symmetry, stages)
 
 
 def search_and_refine(

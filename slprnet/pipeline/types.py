@@ -267,6 +267,12 @@ class IcpConfig:
         depth_tolerance_factor: depth difference still counted as the same surface in the depth test
             (floored at ``min_distance_m``).
         violation_weight: weight of a model sample the camera sees through, against one that matches.
+        track_distance_factors: the coarse-to-fine stages (as ``distance_factors``) that refine a pose
+            carried over from an earlier frame (:attr:`EstimateOptions.priors`). Why the last stage only:
+            a part that stayed is within a millimetre or two of its prior, and one that moved further is
+            searched again anyway (its refined score falls below :attr:`PostprocessConfig.track_keep_ratio`
+            of its searched score); the coarse stages only cost time. First 20 hard test_mixed bins
+            (``benchmarks/model/tracking.py``, ``reports/tracking_*``): see ``benchmarks/model/README.md``.
         score_view_fraction: a searched instance's score, the share of its visible side the depth data
             confirms, is taken over at least this fraction of the object's typical visible side (the
             median over views, :meth:`~slprnet.pipeline.refine.ModelSurface.typical_visible`): a pose that
@@ -308,14 +314,17 @@ class IcpConfig:
     depth_tolerance_factor: float = 0.02
     violation_weight: float = 2.0
     score_view_fraction: float = 0.5
+    track_distance_factors: tuple[float, ...] = (0.05,)
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.score_view_fraction <= 1.0:
             raise ValueError(f"score_view_fraction must lie in [0, 1], got {self.score_view_fraction}")
         if self.method not in ("generalized", "point_to_plane"):
             raise ValueError(f"method must be 'generalized' or 'point_to_plane', got {self.method!r}")
-        if not self.distance_factors or any(f <= 0 for f in self.distance_factors):
-            raise ValueError(f"distance_factors must be positive, got {self.distance_factors}")
+        for name in ("distance_factors", "track_distance_factors"):
+            factors = getattr(self, name)
+            if not factors or any(f <= 0 for f in factors):
+                raise ValueError(f"{name} must be a non-empty tuple of positive factors, got {factors}")
         if self.model_points < 10:
             raise ValueError(f"model_points must be >= 10, got {self.model_points}")
         if self.search_starts < 0:

@@ -19,6 +19,7 @@ from slprnet.pipeline.hypotheses import (
     search_and_refine,
     search_pose,
     start_rotations,
+    track_pose,
 )
 from slprnet.pipeline.refine import (
     ModelSurface,
@@ -298,6 +299,40 @@ def test_refinement_skips_candidates_far_behind(catalog, monkeypatch: pytest.Mon
     assert found[1.0][2] < 0.1 * obj.diameter_m, found
     with pytest.raises(ValueError, match="refine_score_ratio must lie in"):
         IcpConfig(refine_score_ratio=-0.1)
+
+
+def test_track_pose_refines_over_its_own_stages(catalog) -> None:
+    """``IcpConfig.track_distance_factors``: a prior 1 cm off (a part that stayed, a network centre that
+    wobbled) is refined onto the truth by the last stage alone (the default); 2 cm and 10 degrees off (a
+    part nudged) the last stage cannot reach it and the depth test says so with a score far below the
+    searched one's, so the estimator searches the part again; the three stages of a search candidate's
+    refinement would have reached it."""
+    obj = catalog.get("brick")
+    scene = alone_on_a_floor(obj, R_TRUE, T_TRUE)
+    surface = SurfaceCache(2000).get(obj)
+    config = IcpConfig()
+    assert config.track_distance_factors == (0.05,)
+    errors, scores = {}, {}
+    for off_m, turn_deg in ((0.01, 5.0), (0.02, 10.0)):
+        R0 = axis_angle_to_matrix(np.array([0.0, 0.0, 1.0]) * np.deg2rad(turn_deg)) @ R_TRUE
+        t0 = T_TRUE + np.array([off_m, 0.0, 0.0])
+        for stages in (config.track_distance_factors, config.distance_factors):
+            tracked = track_pose(
+                scene, R0, t0, surface, obj.diameter_m, obj.symmetry, IcpConfig(track_distance_factors=stages)
+            )
+            assert tracked is not None
+            R, t, _refinement, support = tracked
+            error_m = pose_distance(R, t, R_TRUE, T_TRUE, obj.Lambda, obj.symmetry)
+            errors[off_m, stages] = error_m / obj.diameter_m
+            scores[off_m, stages] = support.score(config.violation_weight, len(surface.points))
+    last, full = config.track_distance_factors, config.distance_factors
+    assert max(errors[0.01, last], errors[0.01, full], errors[0.02, full]) < 0.01, errors
+    assert errors[0.02, last] > 0.1, errors
+    assert scores[0.02, last] < 0.5 * scores[0.02, full], scores
+    with pytest.raises(ValueError, match=r"track_distance_factors must be a non-empty tuple of positive"):
+        IcpConfig(track_distance_factors=())
+    with pytest.raises(ValueError, match=r"distance_factors must be a non-empty tuple of positive"):
+        IcpConfig(distance_factors=(0.1, -0.05))
 
 
 def test_search_gives_up_on_an_empty_neighbourhood(bunny) -> None:

@@ -197,6 +197,7 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     assert defaults.estimator.config.alternative_class_prob == 0.05
     assert defaults.estimator.config.alternative_refine_ratio == 0.5
     assert defaults.estimator.config.alternative_skip_fraction == 0.0
+    assert defaults.estimator.config.icp.track_distance_factors == (0.05,)
     assert defaults.estimator.workers.workers == available_cpus()
     defaults.close()
     monkeypatch.setenv("SLPRNET_POSE_SEARCH_STARTS", "0")
@@ -205,12 +206,19 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     monkeypatch.setenv("SLPRNET_POSE_WORKERS", "1")
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_REFINE_RATIO", "0")
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION", "0.8")
+    monkeypatch.setenv("SLPRNET_POSE_TRACK_DISTANCE_FACTORS", "[0.2, 0.1, 0.05]")
     fast = make_engine(transport_model)
     assert fast.estimator.config.icp.search_starts == 0 and fast.estimator.config.passes == 1
     assert fast.estimator.config.alternative_class_prob == 1.0 and fast.estimator.workers.workers == 1
     assert fast.estimator.config.alternative_refine_ratio == 0.0
     assert fast.estimator.config.alternative_skip_fraction == 0.8
+    assert fast.estimator.config.icp.track_distance_factors == (0.2, 0.1, 0.05)
     fast.close()
+    for bad in ("[]", "[0.1, -0.05]", "0.05"):
+        monkeypatch.setenv("SLPRNET_POSE_TRACK_DISTANCE_FACTORS", bad)
+        with pytest.raises(ValueError, match="pose_track_distance_factors"):
+            Settings()
+    monkeypatch.delenv("SLPRNET_POSE_TRACK_DISTANCE_FACTORS")
     monkeypatch.setenv("SLPRNET_POSE_PASSES", "0")
     with pytest.raises(ValueError, match="pose_passes"):
         Settings()

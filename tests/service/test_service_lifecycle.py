@@ -53,6 +53,22 @@ def test_invalid_settings_exit(transport_model) -> None:
     assert proc.returncode == 2 and "invalid settings: max_concurrent" in proc.stderr
 
 
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("0.05, 0.1", 'error parsing value for field "pose_track_distance_factors"'),
+        ("[0.1, -0.05]", "pose_track_distance_factors.1: Input should be greater than 0"),
+    ],
+)
+def test_invalid_environment_settings_exit(transport_model, value: str, message: str) -> None:
+    """A list setting from the environment: not JSON, or a value out of range, is a clear exit."""
+    env = server_env(transport_model, http_port=0, grpc_port=0)
+    env["SLPRNET_POSE_TRACK_DISTANCE_FACTORS"] = value
+    proc = subprocess.run(serve_command(False), env=env, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert proc.returncode == 2 and f"invalid settings: {message}" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
 def test_sigterm_finishes_in_flight_requests(tmp_path, transport_model) -> None:
     """SIGTERM while a request runs: that request still gets its 200, readiness flips, the process exits 0."""
     from service_testlib import grpc_stub, render_scene
