@@ -31,7 +31,9 @@ class Quaternion(BaseModel):
 
 
 class Refinement(BaseModel):
-    method: str = Field(description='"icp_point_to_plane", or "none" when refinement was off')
+    method: str = Field(
+        description='"icp_generalized" (the default) or "icp_point_to_plane"; "none" when refinement was off'
+    )
     fitness: float | None = Field(
         description="fraction of the camera-facing model points with a scene point within the final "
         "correspondence distance; null when not measured"

@@ -523,7 +523,7 @@ class PoseEstimator:
 
         def track(inst: Instance, index: int, prior: PosePrior) -> Instance | None:
             spec, surface = self._class_surface(index)
-            result = track_pose(scene, prior.R, prior.t, surface, spec.diameter_m, spec.symmetry, icp)
+            result = track_pose(scene, prior.R, prior.t, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
             if result is None:
                 return None
             kept = as_class(inst, index, surface, result)

@@ -567,28 +567,45 @@ def track_pose(
     scene: SceneCloud,
     R: np.ndarray,
     t: np.ndarray,
+    centre: np.ndarray,
     surface: ModelSurface,
     diameter_m: float,
     symmetry: Symmetry,
     config: IcpConfig,
 ) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
-    """A pose from an earlier frame, ``(R (3, 3), t (3,))``, refined onto this scene as a search candidate
-    is (ICP over the stages :attr:`IcpConfig.track_distance_factors`, then the depth test over the crop
-    the search would have judged).
+    """A pose from an earlier frame, ``(R (3, 3), t (3,))``, refined onto this scene (ICP over the stages
+    :attr:`IcpConfig.track_distance_factors`) and judged as a search candidate is: by the depth test over
+    the crop a search from the network's ``centre`` (3,) in this frame would have judged.
 
     Why: in a bin seen frame after frame most parts have not moved, and one refinement from where a part
-    was costs a few percent of searching it again; the depth test says whether it is still there.
+    was costs a few percent of searching it again; the depth test says whether it is still there. Why
+    that crop: the search's score, which the tracked one is held against, was judged over the crop around
+    the network's centre, and a part's centre lies up to ~0.45 diameters from it; judged around its own
+    centre, a partly buried part's same pose in the same frame scored up to 84 % lower (ad hoc, 6 mixed
+    bins: 9 of the 15 refinements below 90 % of their searched score).
 
     Returns:
-        ``(R, t, refinement, support)`` as :func:`refine_search`, or None when too few scene points lie
-        near the pose to judge it.
+        ``(R, t, refinement, support)`` as :func:`refine_search`; when the earlier pose itself scores
+        better in the depth test than its refinement, that pose, unmoved, with ``refinement`` the ICP's
+        method, no fitness or RMSE, ``converged`` True (the pose is an ICP fit of an earlier frame). None
+        when too few scene points lie near ``centre`` to judge any pose.
     """
-    judged = _judged_crop(scene, np.asarray(t, dtype=np.float64), diameter_m, config)
+    judged = _judged_crop(scene, np.asarray(centre, dtype=np.float64), diameter_m, config)
     if judged is None:
         return None
     _, rays, tolerance = judged
     stages = replace(_unleashed(config), distance_factors=config.track_distance_factors)
-    return _refine_and_judge(scene, R, t, rays, tolerance, surface, diameter_m, symmetry, stages)
+    refined = _refine_and_judge(scene, R, t, rays, tolerance, surface, diameter_m, symmetry, stages)
+    # The depth test is the judge, as between a search's candidates: ICP fits every scene point of its
+    # crop, neighbours included, and can slide a pose the data confirmed onto one it confirms less (the
+    # other 6 of those 15: moved 0.1-5 % of a diameter, to scores 1-100 % lower).
+    R0, t0 = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    visible = surface.points[surface.visible(R0, t0, config.facing_cos)]
+    unmoved = depth_support(rays, visible @ R0.T + t0, tolerance)
+    samples = len(surface.points)
+    if unmoved.score(config.violation_weight, samples) > refined[3].score(config.violation_weight, samples):
+        return R0, t0, Refinement(refined[2].method, None, None, True), unmoved
+    return refined
 
 
 def search_and_refine(

@@ -538,7 +538,9 @@ class Refinement:
             correspondence distance, *for the returned pose*; None when not measured.
         inlier_rmse_m: RMS distance (metres) of those correspondences; None when not measured.
         converged: the refined pose was accepted; False means ICP was not run, diverged or lacked points,
-            and the returned pose is the network's.
+            and the returned pose is the network's. A tracked instance (:attr:`Instance.track`) may keep
+            an earlier frame's refined pose that this frame's depth data confirms better than its
+            refinement: converged, without fitness or RMSE.
     """
 
     method: str

@@ -318,7 +318,14 @@ def test_track_pose_refines_over_its_own_stages(catalog) -> None:
         t0 = T_TRUE + np.array([off_m, 0.0, 0.0])
         for stages in (config.track_distance_factors, config.distance_factors):
             tracked = track_pose(
-                scene, R0, t0, surface, obj.diameter_m, obj.symmetry, IcpConfig(track_distance_factors=stages)
+                scene,
+                R0,
+                t0,
+                T_TRUE,
+                surface,
+                obj.diameter_m,
+                obj.symmetry,
+                IcpConfig(track_distance_factors=stages),
             )
             assert tracked is not None
             R, t, _refinement, support = tracked
@@ -333,6 +340,44 @@ def test_track_pose_refines_over_its_own_stages(catalog) -> None:
         IcpConfig(track_distance_factors=())
     with pytest.raises(ValueError, match=r"distance_factors must be a non-empty tuple of positive"):
         IcpConfig(distance_factors=(0.1, -0.05))
+
+
+def test_track_pose_keeps_an_earlier_pose_its_refinement_would_make_worse(catalog) -> None:
+    """Parts at their true pose, a neighbour resting on them: ICP from the truth often slides a little
+    onto the neighbour's points, to a pose the depth test confirms less. ``track_pose`` then keeps the
+    earlier pose itself (unmoved, converged, no fitness), so it never returns a pose the depth data
+    confirms less than the one it was given, judged around a network centre 1 cm off."""
+    rng = np.random.default_rng(0)
+    config = IcpConfig()
+    kept_unmoved = 0
+    for _ in range(8):
+        part, neighbour = catalog.get(str(rng.choice(["bracket", "bunny", "gear"]))), catalog.get("brick")
+        R, t = axis_angle_to_matrix(rng.normal(size=3)), np.array([0.0, 0.0, 0.6])
+        Rn = axis_angle_to_matrix(rng.normal(size=3))
+        tn = t + np.array([rng.uniform(0.03, 0.06), rng.uniform(-0.02, 0.02), -0.04])
+        far = max(
+            (np.asarray(o.load_mesh().vertices) @ Ro.T + to)[:, 2].max()
+            for o, Ro, to in ((part, R, t), (neighbour, Rn, tn))
+        )
+        scene = SceneCloud(render([(part, R, t), (neighbour, Rn, tn)], floor_z=far + 0.001).points)
+        surface = SurfaceCache(2000).get(part)
+        centre = t + rng.normal(size=3) * 0.01
+        tracked = track_pose(scene, R, t, centre, surface, part.diameter_m, part.symmetry, config)
+        assert tracked is not None
+        R1, t1, refinement, support = tracked
+        samples = len(surface.points)
+        rays = RayIndex(scene.crop(centre, config.search_crop_factor * part.diameter_m))
+        tolerance = max(config.depth_tolerance_factor * part.diameter_m, config.min_distance_m)
+        visible = surface.points[surface.visible(R, t, config.facing_cos)]
+        given = depth_support(rays, visible @ R.T + t, tolerance)
+        assert support.score(config.violation_weight, samples) >= given.score(
+            config.violation_weight, samples
+        )
+        if refinement.fitness is None:
+            kept_unmoved += 1
+            assert np.array_equal(R1, R) and np.array_equal(t1, t) and refinement.converged
+            assert support == given
+    assert 0 < kept_unmoved < 8, kept_unmoved  # both ways happen in these scenes
 
 
 def test_search_gives_up_on_an_empty_neighbourhood(bunny) -> None:
