@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -199,6 +200,15 @@ def main(argv: list[str] | None = None) -> int:
                 poses = ServicePoses(client, stream=args.stream)
                 reports = episodes(poses)
         mode = poses.mode
+    # An earlier run into the same folder may have run more episodes than this one: its extra seed_NN
+    # reports would sit beside this run's as if they were part of it.
+    ran = {f"seed_{seed:02d}" for seed in range(len(reports))}
+    earlier = [p for p in out.glob("seed_[0-9][0-9]") if (p / "report.json").is_file()]
+    stale = sorted(p for p in earlier if p.name not in ran)
+    for path in stale:
+        shutil.rmtree(path)
+    if stale:
+        print(f"removed {[p.name for p in stale]} of an earlier run from {out}", flush=True)
     summary = summarize(reports, mode)
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "summary.md").write_text(markdown(summary))

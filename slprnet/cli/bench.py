@@ -298,6 +298,10 @@ def _stream(c: _Clients, fps: float, seconds: float, track: bool | None) -> dict
         "dropped": int(last.frames_dropped) if last is not None else n_frames,
         "answered_fps": answered / wall,
         "reply_ms_p50": float(np.percentile(ages, 50)) * 1000.0 if ages else None,
+        # A tracked stream's frames are mostly fast, with a full search now and then (new parts, or
+        # parts carried over track_max_frames): the tail is what a robot waiting on a pose notices.
+        "reply_ms_p95": float(np.percentile(ages, 95)) * 1000.0 if ages else None,
+        "reply_ms_max": float(np.max(ages)) * 1000.0 if ages else None,
         "tracked_fraction": tracked / detections if detections else None,
         "seconds": wall,
     }
@@ -392,7 +396,12 @@ def _bench(args: argparse.Namespace) -> int:
     print(
         f"stream: offered {s['offered_fps']:g} fps, answered {s['answered_fps']:.2f} fps, "
         f"dropped {s['dropped']} of {s['frames']} frames, errors {s['errors']}"
-        + ("" if s["reply_ms_p50"] is None else f", reply p50 {s['reply_ms_p50']:.0f} ms after its frame")
+        + (
+            ""
+            if s["reply_ms_p50"] is None
+            else f", reply p50 {s['reply_ms_p50']:.0f} ms / p95 {s['reply_ms_p95']:.0f} ms / max "
+            f"{s['reply_ms_max']:.0f} ms after its frame"
+        )
         + (
             ""
             if s["tracked_fraction"] is None

@@ -69,6 +69,8 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
     assert t["one_client"]["errors"] == t["concurrent"]["errors"] == 0 and t["speedup"] > 0
     assert report["stream"]["frames"] == 4 and report["stream"]["errors"] == 0
     assert report["stream"]["answered"] >= 1
+    stream = report["stream"]
+    assert 0 < stream["reply_ms_p50"] <= stream["reply_ms_p95"] <= stream["reply_ms_max"], stream
     # Without the pose search nothing is tracked (every frame has the camera's one frame_id).
     assert report["stream"]["tracked_fraction"] == 0.0
 
