@@ -529,8 +529,15 @@ def _refine_and_judge(
     """Coarse-to-fine ICP from ``(R (3, 3), t (3,))`` (``config`` unleashed), then the depth test of the
     refined pose's visible side (unoccluded by the model itself) against ``rays``."""
     R1, t1, refinement = refine_pose(scene, R, t, surface, diameter_m, symmetry, config)
-    visible = surface.points[surface.visible(R1, t1, config.facing_cos)]
-    return R1, t1, refinement, depth_support(rays, visible @ R1.T + t1, tolerance_m)
+    return R1, t1, refinement, _judge(R1, t1, rays, tolerance_m, surface, config)
+
+
+def _judge(
+    R: np.ndarray, t: np.ndarray, rays: RayIndex, tolerance_m: float, surface: ModelSurface, config: IcpConfig
+) -> DepthSupport:
+    """The depth test of pose ``(R (3, 3), t (3,))``'s visible side (unoccluded by the model itself)."""
+    visible = surface.points[surface.visible(R, t, config.facing_cos)]
+    return depth_support(rays, visible @ R.T + t, tolerance_m)
 
 
 def refine_search(
@@ -600,8 +607,7 @@ def track_pose(
     # crop, neighbours included, and can slide a pose the data confirmed onto one it confirms less (the
     # other 6 of those 15: moved 0.1-5 % of a diameter, to scores 1-100 % lower).
     R0, t0 = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
-    visible = surface.points[surface.visible(R0, t0, config.facing_cos)]
-    unmoved = depth_support(rays, visible @ R0.T + t0, tolerance)
+    unmoved = _judge(R0, t0, rays, tolerance, surface, config)
     samples = len(surface.points)
     if unmoved.score(config.violation_weight, samples) > refined[3].score(config.violation_weight, samples):
         return R0, t0, Refinement(refined[2].method, None, None, True), unmoved
