@@ -75,7 +75,13 @@ class Settings(BaseSettings):
             confirms it there, or it is new, or after the frames ``PostprocessConfig.track_max_frames`` /
             ``track_min_score`` allow (:attr:`EstimateOptions.priors
             <slprnet.pipeline.types.EstimateOptions.priors>`). For a fixed camera; a frame's ``track``
-            option overrides it (off for a camera on the arm). Unary requests never track.
+            option overrides it (off for a camera on the arm). A unary request tracks only when it names
+            a ``track_id`` (``request_tracks``).
+        request_tracks: track ids whose poses the server keeps for requests that name one (HTTP
+            ``track_id``, gRPC ``EstimatePoses`` ``options.track_id``: a fixed camera sending one request per
+            capture, tracked as a stream's frames are; :mod:`service.core.tracks`), the least recently
+            answered forgotten first; 0 turns it off.
+        request_track_ttl_s: seconds a track id's poses are kept after its last answer.
         log_level: Python logging level name.
         access_log: log one line per HTTP request.
         warmup: run the model once before reporting ready.
@@ -125,6 +131,8 @@ class Settings(BaseSettings):
     processes: int = Field(default=1, ge=1, le=256)
     stream_frames_in_flight: int | None = Field(default=None, ge=1)
     stream_tracking: bool = True
+    request_tracks: int = Field(default=64, ge=0, le=100_000)
+    request_track_ttl_s: float = Field(default=300.0, gt=0)
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     access_log: bool = True
     warmup: bool = True

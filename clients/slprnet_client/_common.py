@@ -12,6 +12,7 @@ import dataclasses
 import io
 import math
 import random
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 from urllib.parse import urlsplit
@@ -29,6 +30,9 @@ __all__ = [
 ]
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
+# The server's track ids (service.core.tracks.TRACK_ID_PATTERN), checked before sending; the SDK installs
+# without the service, so the pattern is restated here.
+_TRACK_ID = re.compile(r"^[A-Za-z0-9._:/@-]{1,128}$")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +102,10 @@ class EstimateOptions:
         track: gRPC streams only: start each frame from the poses of the stream's last answer and search
             only the parts that moved or appeared (None: the server's default, on). Off for a camera that
             moves between frames.
+        track_id: single requests only (HTTP, gRPC ``EstimatePoses``): a name for a camera that stays put
+            between requests; each request starts from the poses of the server's newest answer to a request
+            with the same ``track_id`` and searches only the parts that moved or appeared (1 to 128
+            letters, digits and ``. _ : / @ -``; None: no tracking).
     """
 
     frame_id: str = "camera"
@@ -109,6 +117,7 @@ class EstimateOptions:
     icp: bool | None = None
     stop_early: bool = False
     track: bool | None = None
+    track_id: str | None = None
 
     @classmethod
     def build(
@@ -122,6 +131,7 @@ class EstimateOptions:
         icp: bool | None = None,
         stop_early: bool = False,
         track: bool | None = None,
+        track_id: str | None = None,
     ) -> EstimateOptions:
         """Check and normalise options.
 
@@ -153,6 +163,10 @@ class EstimateOptions:
             raise ValueError("stop_early needs max_instances: the count of parts to stop at")
         if track is not None and not isinstance(track, bool):
             raise ValueError(f"track must be True, False or None, got {track!r}")
+        if track_id is not None and not (isinstance(track_id, str) and _TRACK_ID.fullmatch(track_id)):
+            raise ValueError(
+                f"track_id must be 1 to 128 characters of letters, digits and . _ : / @ -, got {track_id!r}"
+            )
         return cls(
             frame_id=str(frame_id),
             roi=box,
@@ -163,6 +177,7 @@ class EstimateOptions:
             icp=None if icp is None else bool(icp),
             stop_early=stop_early,
             track=track,
+            track_id=track_id,
         )
 
     def query(self) -> dict[str, str]:
@@ -182,6 +197,8 @@ class EstimateOptions:
             params["max_depth"] = repr(self.max_depth)
         if self.icp is not None:
             params["icp"] = "true" if self.icp else "false"
+        if self.track_id is not None:
+            params["track_id"] = self.track_id
         return params
 
 

@@ -86,6 +86,8 @@ def _proto_options(options: EstimateOptions) -> Any:
     msg.stop_early = options.stop_early
     if options.track is not None:
         msg.track = options.track
+    if options.track_id is not None:
+        msg.track_id = options.track_id
     return msg
 
 

@@ -118,6 +118,7 @@ def _option_dict(options: EstimateOptions) -> dict[str, Any]:
         "icp": options.icp,
         "stop_early": options.stop_early,
         "track": options.track,
+        "track_id": options.track_id,
     }
 
 
@@ -205,6 +206,7 @@ class PoseClient(_ClientBase):
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track_id: str | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """Poses of the instances in a point cloud.
@@ -220,6 +222,9 @@ class PoseClient(_ClientBase):
             icp: ICP refinement on / off (default: on).
             stop_early: stop once ``max_instances`` parts score at least ``min_score``, searching them in
                 the network's order (a pick request's next parts, fast; see ``EstimateOptions``).
+            track_id: a name for a camera that stays put between requests: the server starts from the
+                poses of its newest answer with the same ``track_id``, refining the parts that stayed put
+                instead of searching them (``Detection.tracked``). Leave it out for a moving camera.
             timeout: seconds for this call (default: the client's).
 
         Raises:
@@ -227,7 +232,7 @@ class PoseClient(_ClientBase):
             PoseServiceError: the server refused the request or could not be reached.
         """
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
         )
         data, n = encode_cloud(points)
         result: PoseResult = self._t.estimate_cloud(data, n, options, timeout)
@@ -247,6 +252,7 @@ class PoseClient(_ClientBase):
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track_id: str | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """Poses of the instances in a depth image.
@@ -263,7 +269,7 @@ class PoseClient(_ClientBase):
             PoseServiceError: the server refused the request or could not be reached.
         """
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
         )
         prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
         assert prepared.depth is not None
@@ -430,11 +436,12 @@ class AsyncPoseClient(_ClientBase):
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track_id: str | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """See :meth:`PoseClient.estimate`."""
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
         )
         data, n = encode_cloud(points)
         result: PoseResult = await self._t.estimate_cloud(data, n, options, timeout)
@@ -454,11 +461,12 @@ class AsyncPoseClient(_ClientBase):
         max_depth: float | None = None,
         icp: bool | None = None,
         stop_early: bool = False,
+        track_id: str | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """See :meth:`PoseClient.estimate_depth`."""
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
         )
         prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
         assert prepared.depth is not None

@@ -69,8 +69,9 @@ class Detection:
         matrix: ``(4, 4)`` ``T_camera_object`` (read-only; :meth:`as_matrix` gives a writable copy).
         refinement: ICP statistics.
         support: sampled points that voted for the instance.
-        tracked: the pose was carried over from an earlier frame of a gRPC stream and verified against
-            this frame (``stream(track=...)``) rather than searched anew.
+        tracked: the pose was carried over from an earlier frame of a gRPC stream
+            (``stream(track=...)``) or an earlier request with the same ``track_id`` and verified against
+            this one rather than searched anew.
     """
 
     id: int
@@ -162,6 +163,7 @@ class Detection:
                 converged=bool(r["converged"]),
             ),
             support=data.get("support", 0),
+            tracked=data.get("tracked", False),
         )
 
     @classmethod

@@ -16,6 +16,7 @@ from fastapi.security import APIKeyHeader
 
 from service.core.engine import InferenceEngine
 from service.core.errors import InvalidInput, NotReady, Unauthorized
+from service.core.tracks import TRACK_ID_PATTERN
 from service.settings import Settings
 from slprnet.pipeline.estimator import EstimateOptions
 
@@ -119,3 +120,22 @@ def pose_options(
         min_score=min_score,
         stop_early=stop_early,
     )
+
+
+def track_id_param(
+    track_id: Annotated[
+        str | None,
+        Query(
+            pattern=TRACK_ID_PATTERN,
+            description="a name for a camera that stays put between requests (1 to 128 letters, digits "
+            "and . _ : / @ -): the request starts from the poses of the newest answered request with the "
+            "same track_id and refines each part where it was, searching only the parts that moved, "
+            "appeared, were uncovered or were carried over for ten requests (the response marks the others "
+            "`tracked`); the server keeps the poses of its SLPRNET_REQUEST_TRACKS most recently answered "
+            "ids for SLPRNET_REQUEST_TRACK_TTL_S seconds. Leave it out for a camera that moves (on the "
+            "arm) or a scene changed between requests beyond a few parts",
+            examples=["cell-3/bin-camera"],
+        ),
+    ] = None,
+) -> str | None:
+    return track_id

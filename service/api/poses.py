@@ -18,7 +18,7 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from service.api.deps import get_engine, get_settings, pose_options, require_api_key
+from service.api.deps import get_engine, get_settings, pose_options, require_api_key, track_id_param
 from service.api.errors import problem_responses, request_id_of
 from service.api.schemas import PointsBody, PoseResponse
 from service.core import decoding
@@ -159,6 +159,7 @@ async def _read_upload(request: Request) -> tuple[bytes, str | None, str, dict[s
 async def estimate_poses(
     request: Request,
     options: Annotated[EstimateOptions, Depends(pose_options)],
+    track_id: Annotated[str | None, Depends(track_id_param)],
     engine: Annotated[InferenceEngine, Depends(get_engine)],
     settings: Annotated[Settings, Depends(get_settings)],
 ) -> PoseResponse:
@@ -184,7 +185,7 @@ async def estimate_poses(
     start = time.perf_counter()
     points = await run_in_threadpool(_decode_cloud, data, fmt, settings.max_points)
     decode_ms = (time.perf_counter() - start) * 1000.0
-    result = await engine.estimate_cloud_async(points, options, decode_ms=decode_ms)
+    result = await engine.estimate_cloud_async(points, options, decode_ms=decode_ms, track_id=track_id)
     return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")
 
 
@@ -227,6 +228,7 @@ def _pixels(name: str, query: int | None, fields: dict[str, str]) -> int:
 async def estimate_poses_depth(
     request: Request,
     options: Annotated[EstimateOptions, Depends(pose_options)],
+    track_id: Annotated[str | None, Depends(track_id_param)],
     engine: Annotated[InferenceEngine, Depends(get_engine)],
     settings: Annotated[Settings, Depends(get_settings)],
     fx: Annotated[float | None, Query(description="focal length x, pixels")] = None,
@@ -276,5 +278,7 @@ async def estimate_poses_depth(
     start = time.perf_counter()
     depth = await run_in_threadpool(decoding.decode_depth, data, fmt, settings.max_points, k.width, k.height)
     decode_ms = (time.perf_counter() - start) * 1000.0
-    result = await engine.estimate_depth_async(depth, k, scale, options, decode_ms=decode_ms)
+    result = await engine.estimate_depth_async(
+        depth, k, scale, options, decode_ms=decode_ms, track_id=track_id
+    )
     return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")

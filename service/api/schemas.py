@@ -52,6 +52,11 @@ class Detection(BaseModel):
     matrix: list[float] = Field(min_length=16, max_length=16, description="T_camera_object, row-major")
     refinement: Refinement
     support: int = Field(description="number of sampled points that voted for the instance")
+    tracked: bool = Field(
+        default=False,
+        description="the pose was carried over from an earlier request with the same track_id (or an "
+        "earlier frame of a gRPC stream) and verified against this one's depth instead of searched anew",
+    )
 
     @classmethod
     def from_instance(cls, index: int, inst: Instance) -> Detection:
@@ -73,6 +78,7 @@ class Detection(BaseModel):
                 converged=bool(r.converged),
             ),
             support=int(inst.support),
+            tracked=bool(inst.tracked),
         )
 
 

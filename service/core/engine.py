@@ -14,6 +14,8 @@ ICP) is :class:`slprnet.pipeline.estimator.PoseEstimator`'s; this module adds wh
   request beyond that is refused at once with :class:`~service.core.errors.Overloaded` (HTTP 503 with
   ``Retry-After``, gRPC RESOURCE_EXHAUSTED) instead of joining an unbounded queue; one that waits and runs
   longer than ``request_timeout_s`` is given up (cancelled if it has not started);
+- tracking between requests: a request naming a ``track_id`` starts from the poses of the newest answered
+  request with that id and leaves its own for the next (:mod:`service.core.tracks`);
 - timings: ``timing_ms`` of the estimator plus ``decode`` (transport decoding, measured by the caller) and
   ``queue`` (waiting for a worker); ``total`` is their sum; all are exported as Prometheus histograms.
 
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import dataclasses
 import logging
 import threading
 import time
@@ -38,6 +41,7 @@ import numpy as np
 
 from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
 from service.core.metrics import ServiceMetrics
+from service.core.tracks import TrackStore, check_track_id
 from service.settings import Settings
 from slprnet.pipeline.estimator import (
     EstimateOptions,
@@ -226,6 +230,7 @@ class InferenceEngine:
         self._broken = False
         # Called (from any thread) when the engine can no longer serve: the runner stops the server.
         self.on_fatal: Callable[[], None] | None = None
+        self.tracks = TrackStore(settings.request_tracks, settings.request_track_ttl_s)
         info = self.model_info
         self.metrics.model_info.labels(
             name=info.name, version=info.version, n_points=str(info.n_points), k=str(info.k)
@@ -504,18 +509,44 @@ class InferenceEngine:
         self._check_depth_size(depth)
         return self.submit(self._depth_now, depth, intrinsics, depth_scale, options)
 
+    def _begin_track(
+        self, options: EstimateOptions, track_id: str | None
+    ) -> tuple[EstimateOptions, int | None]:
+        """``options`` with the kept poses of ``track_id`` as priors, and the request's ticket (None
+        without a track id)."""
+        if track_id is None:
+            return options, None
+        try:
+            check_track_id(track_id)
+        except ValueError as exc:
+            raise InvalidInput(str(exc)) from None
+        ticket, priors = self.tracks.begin(track_id)
+        return (dataclasses.replace(options, priors=priors) if priors else options), ticket
+
+    def _end_track(self, track_id: str | None, ticket: int | None, result: EstimateResult) -> EstimateResult:
+        if track_id is not None and ticket is not None:
+            self.tracks.finish(track_id, ticket, result.priors)
+        return result
+
     def estimate_cloud(
-        self, points: np.ndarray, options: EstimateOptions | None = None, decode_ms: float = 0.0
+        self,
+        points: np.ndarray,
+        options: EstimateOptions | None = None,
+        decode_ms: float = 0.0,
+        track_id: str | None = None,
     ) -> EstimateResult:
-        """Instances in a cloud, blocking; ``points`` (N, 3) camera frame, metres.
+        """Instances in a cloud, blocking; ``points`` (N, 3) camera frame, metres. ``track_id``: start from
+        the poses of the newest answered request with this id, and keep this one's
+        (:mod:`service.core.tracks`).
 
         Raises:
             PayloadTooLarge: more than ``max_points`` points.
-            InvalidInput: the pipeline rejected the cloud or the options.
+            InvalidInput: the pipeline rejected the cloud or the options, or a malformed ``track_id``.
             NotReady, Overloaded: see :meth:`submit`, or the request timed out.
         """
-        future = self.submit_cloud(points, options or EstimateOptions())
-        return self._finish(self.wait(future), decode_ms)
+        opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
+        future = self.submit_cloud(points, opts)
+        return self._end_track(track_id, ticket, self._finish(self.wait(future), decode_ms))
 
     def estimate_depth(
         self,
@@ -524,17 +555,25 @@ class InferenceEngine:
         depth_scale: float,
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
+        track_id: str | None = None,
     ) -> EstimateResult:
-        """Instances in a depth image (H, W) in ``depth_scale`` metres per unit, blocking."""
-        future = self.submit_depth(depth, intrinsics, depth_scale, options or EstimateOptions())
-        return self._finish(self.wait(future), decode_ms)
+        """Instances in a depth image (H, W) in ``depth_scale`` metres per unit, blocking; ``track_id`` as
+        for :meth:`estimate_cloud`."""
+        opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
+        future = self.submit_depth(depth, intrinsics, depth_scale, opts)
+        return self._end_track(track_id, ticket, self._finish(self.wait(future), decode_ms))
 
     async def estimate_cloud_async(
-        self, points: np.ndarray, options: EstimateOptions | None = None, decode_ms: float = 0.0
+        self,
+        points: np.ndarray,
+        options: EstimateOptions | None = None,
+        decode_ms: float = 0.0,
+        track_id: str | None = None,
     ) -> EstimateResult:
         """:meth:`estimate_cloud` for asyncio callers (the event loop is never blocked)."""
-        future = self.submit_cloud(points, options or EstimateOptions())
-        return self._finish(await self.wait_async(future), decode_ms)
+        opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
+        future = self.submit_cloud(points, opts)
+        return self._end_track(track_id, ticket, self._finish(await self.wait_async(future), decode_ms))
 
     async def estimate_depth_async(
         self,
@@ -543,10 +582,12 @@ class InferenceEngine:
         depth_scale: float,
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
+        track_id: str | None = None,
     ) -> EstimateResult:
         """:meth:`estimate_depth` for asyncio callers."""
-        future = self.submit_depth(depth, intrinsics, depth_scale, options or EstimateOptions())
-        return self._finish(await self.wait_async(future), decode_ms)
+        opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
+        future = self.submit_depth(depth, intrinsics, depth_scale, opts)
+        return self._end_track(track_id, ticket, self._finish(await self.wait_async(future), decode_ms))
 
     # -- shutdown -----------------------------------------------------------------------------------
 

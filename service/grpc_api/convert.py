@@ -62,6 +62,7 @@ def response_to_proto(response: PoseResponse) -> Any:
                 matrix=d.matrix,
                 refinement=refinement,
                 support=d.support,
+                tracked=d.tracked,
             )
         )
     return pb.EstimatePosesResponse(

@@ -12,7 +12,8 @@ are dropped (counted in every reply). With several estimator processes a stream 
 ``Settings.stream_frames_in_flight`` frames in flight, a further one only while a worker is idle, and its
 replies keep the frames' order. A bad frame gets a reply with an ``error`` and the stream goes on.
 With tracking (``Settings.stream_tracking`` or a frame's ``options.track``) a frame starts from the poses
-of the stream's newest answer (:attr:`~slprnet.pipeline.estimator.EstimateOptions.priors`).
+of the stream's newest answer (:attr:`~slprnet.pipeline.estimator.EstimateOptions.priors`); a unary request
+tracks across requests by its ``options.track_id`` (:mod:`service.core.tracks`), as HTTP does.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import collections
 import dataclasses
 import hmac
 import logging
+import math
 import time
 import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -36,6 +38,7 @@ from service.api.schemas import ModelInfoResponse, PoseResponse
 from service.core import decoding
 from service.core.engine import InferenceEngine, Intrinsics
 from service.core.errors import InvalidInput, NotReady, ServiceError, Unavailable
+from service.core.tracks import TrackStore
 from service.grpc_api.convert import (
     DEPTH_ENCODINGS,
     model_info_to_proto,
@@ -99,13 +102,15 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         request_id: str,
         on_submit: Callable[[], None] | None = None,
         priors: list[PosePrior] | None = None,
+        track_id: str | None = None,
     ) -> tuple[Any, EstimateResult]:
         """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse`` and the pipeline's result; raises
         :class:`ServiceError`.
 
         ``on_submit`` is called in the same step as the estimate is handed to the engine (after decoding),
         so a caller counting its requests not yet in the engine never sees one in neither place.
-        ``priors``: the poses of an earlier frame to track (:attr:`EstimateOptions.priors`).
+        ``priors``: the poses of an earlier frame to track (:attr:`EstimateOptions.priors`); ``track_id``:
+        track from the engine's kept poses of that id instead (:mod:`service.core.tracks`).
         """
         engine = self.engine
         if not engine.ready:
@@ -124,7 +129,9 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             decode_ms = (time.perf_counter() - start) * 1000.0
             if on_submit is not None:
                 on_submit()
-            result = await engine.estimate_cloud_async(points, options, decode_ms=decode_ms)
+            result = await engine.estimate_cloud_async(
+                points, options, decode_ms=decode_ms, track_id=track_id
+            )
         elif which == "depth":
             depth = request.depth
             fmt = DEPTH_ENCODINGS.get(depth.encoding)
@@ -143,13 +150,11 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             if on_submit is not None:
                 on_submit()
             result = await engine.estimate_depth_async(
-                image, intrinsics, depth.depth_scale, options, decode_ms=decode_ms
+                image, intrinsics, depth.depth_scale, options, decode_ms=decode_ms, track_id=track_id
             )
         else:
             raise InvalidInput("the request carries neither a cloud nor a depth image")
         response = response_to_proto(PoseResponse.from_result(result, engine.model_info, request_id))
-        for detection, instance in zip(response.detections, result.instances, strict=True):
-            detection.tracked = instance.tracked
         return response, result
 
     async def EstimatePoses(self, request: Any, context: Any) -> Any:
@@ -158,9 +163,10 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         try:
             if request.options.HasField("track"):
                 raise InvalidInput(
-                    "options.track is a StreamPoses option: a unary request has no earlier frame to track"
+                    "options.track is a StreamPoses option: a unary request tracks by options.track_id"
                 )
-            response, _ = await self._estimate(request, request_id[:128])
+            track_id = request.options.track_id or None
+            response, _ = await self._estimate(request, request_id[:128], track_id=track_id)
         except ServiceError as exc:
             self._record("EstimatePoses", exc.grpc_code, start)
             await self._abort(context, exc)
@@ -188,9 +194,10 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         # engine does not count them among its busy workers yet.
         starting = 0
         # Tracking, per frame_id (the camera's frame, ROS header.frame_id: one stream may carry several
-        # cameras): the index and poses of the newest frame answered. A few frame_ids at most, the least
-        # recently answered forgotten first, so frames that each carry their own id cost no memory.
-        tracks: collections.OrderedDict[str, tuple[int, list[PosePrior]]] = collections.OrderedDict()
+        # cameras): the poses of the newest frame answered. A few frame_ids at most, the least recently
+        # answered forgotten first, so frames that each carry their own id cost no memory; kept while the
+        # stream is open.
+        tracks = TrackStore(TRACKED_CAMERAS, math.inf)
 
         async def answer(index: int, frame: Any) -> Any:
             nonlocal starting
@@ -205,19 +212,20 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
 
             reply = pb.StreamPosesResponse(frame_id=frame_id, frame_index=index)
             try:
-                known = tracks.get(frame_id) if track else None
-                priors = known[1] if known is not None else None
+                if frame.options.track_id:
+                    raise InvalidInput(
+                        "options.track_id is an EstimatePoses option: a stream tracks its frames by their "
+                        "frame_id (options.track)"
+                    )
+                # Frames begin in their order, before anything is awaited: tickets follow the frames, so of
+                # frames in flight side by side finishing out of order, only a newer one's poses replace
+                # a camera's priors; a frame that does not track leaves none behind it.
+                ticket, known = tracks.begin(frame_id)
+                priors = known if track else None
                 response, result = await self._estimate(frame, f"{stream_id}-{index}", on_submit, priors)
                 reply.result.CopyFrom(response)
                 self.metrics.stream_frames.labels(outcome="processed").inc()
-                # Frames in flight side by side may finish out of order: only a newer frame's poses
-                # replace a camera's priors; a frame that does not track leaves none behind it.
-                newest = tracks.get(frame_id)
-                if newest is None or index > newest[0]:
-                    tracks[frame_id] = (index, result.priors if track else [])
-                    tracks.move_to_end(frame_id)
-                    while len(tracks) > TRACKED_CAMERAS:
-                        tracks.popitem(last=False)
+                tracks.finish(frame_id, ticket, result.priors if track else [])
             except ServiceError as exc:
                 reply.error.CopyFrom(pb.FrameError(code=exc.grpc_code.value[0], message=exc.detail))
                 self.metrics.stream_frames.labels(outcome="failed").inc()

@@ -14,7 +14,10 @@ generated (physics drop + rendering, :mod:`slprnet.scenes`) and sent as a 16-bit
    asks for every frame to be searched anew).
 
 Every request asks for the whole frame, or with ``--max-instances`` / ``--min-score`` / ``--stop-early``
-for what a robot's pick request asks (the next few parts, the search stopping once it has them).
+for what a robot's pick request asks (the next few parts, the search stopping once it has them). With
+``--track-id`` every single request (HTTP, unary gRPC) names that track id: a fixed camera polled one
+request at a time, whose requests after the first start from the poses of the last answer (the latency
+runs then report the share of detections tracked).
 Errors are counted, never hidden; ``--json`` prints every figure for scripts.
 """
 
@@ -68,6 +71,12 @@ def register(parser: argparse.ArgumentParser) -> None:
         "--stop-early",
         action="store_true",
         help="a pick request: stop once --max-instances parts reach --min-score (see the API's stop_early)",
+    )
+    parser.add_argument(
+        "--track-id",
+        default=None,
+        help="name this track id in every single request (a fixed camera polled request by request: the "
+        "requests after the first are tracked; default: none)",
     )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.set_defaults(handler=_bench)
@@ -161,11 +170,16 @@ class _Clients:
             options.min_score = args.min_score
         if args.stop_early:
             self.params["stop_early"] = True
+        if args.track_id is not None:
+            self.params["track_id"] = args.track_id
+            options.track_id = args.track_id
         self.png = png
         self.httpx = httpx
         self.local = threading.local()
         # The server's own per-stage timings of each answered HTTP request (list.append is atomic).
         self.stages: list[dict[str, float]] = []
+        # Per answered single request: (detections tracked, detections).
+        self.tracked: list[tuple[int, int]] = []
         limits = [("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)]
         self.channel = grpc.insecure_channel(args.grpc, options=limits)
         self.stub = pb_grpc.PoseEstimationStub(self.channel)
@@ -192,9 +206,12 @@ class _Clients:
             )
             ok = r.status_code == 200
             body = r.json() if ok else {}
-            n = len(body.get("detections", []))
+            found = body.get("detections", [])
+            n = len(found)
             if ok and isinstance(body.get("timing_ms"), dict):
                 self.stages.append(body["timing_ms"])
+            if ok:
+                self.tracked.append((sum(bool(d.get("tracked")) for d in found), n))
         except self.httpx.HTTPError:
             ok, n = False, 0
         return ok, (time.perf_counter() - start) * 1000.0, n
@@ -204,16 +221,23 @@ class _Clients:
         try:
             reply = self.stub.EstimatePoses(self.request, metadata=self.metadata, timeout=120)
             ok, n = True, len(reply.detections)
+            self.tracked.append((sum(d.tracked for d in reply.detections), n))
         except self.grpc.RpcError:
             ok, n = False, 0
         return ok, (time.perf_counter() - start) * 1000.0, n
 
 
-def _latency(call: Any, n: int, warmup: int, label: str) -> dict[str, Any]:
+def _tracked_fraction(counts: list[tuple[int, int]]) -> float | None:
+    detections = sum(n for _, n in counts)
+    return sum(k for k, _ in counts) / detections if detections else None
+
+
+def _latency(call: Any, n: int, warmup: int, label: str, tracked: list[tuple[int, int]]) -> dict[str, Any]:
     from tqdm import tqdm
 
     for _ in range(warmup):
         call()
+    tracked.clear()
     ms, errors, dets = [], 0, []
     for _ in tqdm(range(n), desc=label, leave=False):
         ok, t, d = call()
@@ -227,6 +251,7 @@ def _latency(call: Any, n: int, warmup: int, label: str) -> dict[str, Any]:
         "requests": n,
         "errors": errors,
         "detections": int(np.median(dets)) if dets else 0,
+        "tracked_fraction": _tracked_fraction(tracked),
     }
 
 
@@ -268,6 +293,7 @@ def _stream(c: _Clients, fps: float, seconds: float, track: bool | None) -> dict
             req = c.pb.EstimatePosesRequest()
             req.CopyFrom(c.request)
             req.frame_id = "bench"
+            req.options.ClearField("track_id")  # a stream tracks by frame_id (--track-id is for requests)
             if track is not None:
                 req.options.track = track
             sent[i] = time.perf_counter()
@@ -318,6 +344,13 @@ def _bench(args: argparse.Namespace) -> int:
         raise CliError(f"--max-instances must be at least 1, got {args.max_instances}")
     if args.stop_early and args.max_instances is None:
         raise CliError("--stop-early needs --max-instances: the count of parts to stop at")
+    if args.track_id is not None:
+        from service.core.tracks import check_track_id
+
+        try:
+            check_track_id(args.track_id)
+        except ValueError as exc:
+            raise CliError(f"--track-id: {exc}") from None
     headers = {"X-API-Key": args.api_key} if args.api_key else {}
     try:
         r = httpx.get(f"{args.http.rstrip('/')}/v1/models", headers=headers, timeout=10)
@@ -345,12 +378,13 @@ def _bench(args: argparse.Namespace) -> int:
                 "max_instances": args.max_instances,
                 "min_score": args.min_score,
                 "stop_early": args.stop_early,
+                "track_id": args.track_id,
             },
         }
         for _ in range(args.warmup):
             clients.http()
         clients.stages.clear()
-        results["http_latency_ms"] = _latency(clients.http, args.requests, 0, "HTTP latency")
+        results["http_latency_ms"] = _latency(clients.http, args.requests, 0, "HTTP latency", clients.tracked)
         # Where the time goes inside the server (median per stage over the timed single-client requests):
         # the end-to-end figures alone cannot tell transport from the pose pipeline.
         timed = list(clients.stages)
@@ -358,7 +392,9 @@ def _bench(args: argparse.Namespace) -> int:
             stage: float(np.median([t[stage] for t in timed if stage in t]))
             for stage in (timed[0] if timed else {})
         }
-        results["grpc_latency_ms"] = _latency(clients.grpc_unary, args.requests, args.warmup, "gRPC latency")
+        results["grpc_latency_ms"] = _latency(
+            clients.grpc_unary, args.requests, args.warmup, "gRPC latency", clients.tracked
+        )
         one = _throughput(clients.http, 1, args.requests)
         many = _throughput(clients.http, args.concurrency, max(1, args.requests // 2))
         # No speedup to report when every single-client request failed (they are counted as errors).
@@ -379,10 +415,15 @@ def _bench(args: argparse.Namespace) -> int:
     if args.max_instances is not None or args.min_score is not None:
         stop = ", stop early" if args.stop_early else ""
         print(f"request: max_instances {args.max_instances}, min_score {args.min_score}{stop}")
+    if args.track_id is not None:
+        print(f"single requests tracked as {args.track_id!r}")
     for name, lat in (("HTTP", h), ("gRPC", g)):
+        share = lat["tracked_fraction"]
         print(
             f"{name} latency: p50 {lat['p50']:.1f} ms, p95 {lat['p95']:.1f} ms, max {lat['max']:.1f} ms "
-            f"({lat['requests']} requests, {lat['errors']} errors, {lat['detections']} detections)"
+            f"({lat['requests']} requests, {lat['errors']} errors, {lat['detections']} detections"
+            + ("" if share is None or args.track_id is None else f", {100 * share:.0f} % tracked")
+            + ")"
         )
     if h.get("server_stages_ms"):
         split = ", ".join(f"{stage} {ms:.0f}" for stage, ms in h["server_stages_ms"].items())

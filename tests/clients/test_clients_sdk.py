@@ -149,6 +149,8 @@ def test_malformed_input_fails_before_sending(url, api_key) -> None:
             client.estimate(np.zeros((40, 3)), roi=(1, 2, 3))
         with pytest.raises(ValueError, match="stop_early needs max_instances"):
             client.estimate(np.zeros((40, 3)), stop_early=True)
+        with pytest.raises(ValueError, match="track_id must be 1 to 128 characters"):
+            client.estimate(np.zeros((40, 3)), track_id="bin camera")
 
 
 def test_api_key_is_required_and_sent(url, api_key, scene) -> None:
@@ -300,6 +302,24 @@ def test_a_grpc_stream_tracks_a_static_camera(url, api_key, scene, track) -> Non
         pytest.raises(ValueError, match="track must be True, False or None, got 'yes'"),
     ):
         list(client.stream([scene.points], track="yes"))  # type: ignore[arg-type]
+
+
+def test_requests_naming_a_track_id_track_a_static_camera(url, api_key, scene) -> None:
+    """Single requests of one ``track_id`` (HTTP and unary gRPC): the second starts from the first's poses
+    and its detections say so, the parts found well in the same poses; a depth request of another id starts
+    anew."""
+    track_id = f"sdk-{url.split(':')[0]}"
+    with PoseClient(url, api_key=api_key) as client:
+        first = client.estimate(scene.points, track_id=track_id).detections
+        second = client.estimate(scene.points, track_id=track_id).detections
+        depth = client.estimate_depth(scene.depth_u16(), K, DEPTH_SCALE, track_id=f"{track_id}-depth")
+    assert first and not any(d.tracked for d in first)
+    assert len(second) == len(first) and all(d.tracked for d in second)
+    well = [d for d in second if d.score >= 0.5]  # a poorly explained part may slide
+    assert well
+    for d in well:
+        assert min(np.abs(d.matrix - f.matrix).max() for f in first) < 2e-3
+    assert depth.detections and not any(d.tracked for d in depth.detections)
 
 
 def test_grpc_stream_drops_frames_under_backpressure(urls, api_key, scene) -> None:

@@ -189,6 +189,15 @@ CASES = [
     ),
     ("negative max_depth", "/v1/poses", RAW, GOOD, {"max_depth": "-1"}, 422, "max_depth must be a positive"),
     (
+        "malformed track_id",
+        "/v1/poses",
+        RAW,
+        GOOD,
+        {"track_id": "cell 1"},
+        422,
+        "'track_id': String should match pattern",
+    ),
+    (
         "8-bit png",
         "/v1/poses/depth",
         "image/png",

@@ -48,6 +48,8 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
             "--max-instances",
             "1",
             "--stop-early",
+            "--track-id",
+            "bench-cam",
             "--json",
         )
     finally:
@@ -55,10 +57,17 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     assert report["frame"]["parts"] == 3 and report["frame"]["icp"] is True
-    assert report["request"] == {"max_instances": 1, "min_score": None, "stop_early": True}
+    assert report["request"] == {
+        "max_instances": 1,
+        "min_score": None,
+        "stop_early": True,
+        "track_id": "bench-cam",
+    }
     for key in ("http_latency_ms", "grpc_latency_ms"):
         lat = report[key]
         assert lat["requests"] == 2 and lat["errors"] == 0 and lat["detections"] == 1, (key, lat)
+        # Without the pose search there are no poses to track from (tracking is tested in test_service_grpc).
+        assert lat["tracked_fraction"] == 0.0, (key, lat)
         assert 0 < lat["p50"] <= lat["p95"] <= lat["max"], (key, lat)
     stages = report["http_latency_ms"]["server_stages_ms"]
     assert set(stages) == STAGES, stages
@@ -80,6 +89,8 @@ def test_bench_refuses_bad_arguments_and_an_unreachable_server() -> None:
     assert proc.returncode != 0 and "must be positive" in proc.stderr, proc.stderr
     proc = bench("--stop-early")
     assert proc.returncode != 0 and "--stop-early needs --max-instances" in proc.stderr, proc.stderr
+    proc = bench("--track-id", "bin camera")
+    assert proc.returncode != 0 and "--track-id: track_id must be 1 to 128" in proc.stderr, proc.stderr
     proc = bench("--http", "http://127.0.0.1:9", "--requests", "1")
     assert proc.returncode != 0, proc.stdout
     assert "cannot reach the service at http://127.0.0.1:9" in proc.stderr, proc.stderr

@@ -199,6 +199,7 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     assert defaults.estimator.config.alternative_skip_fraction == 0.0
     assert defaults.estimator.config.icp.track_distance_factors == (0.05,)
     assert defaults.estimator.workers.workers == available_cpus()
+    assert defaults.tracks.capacity == 64 and defaults.tracks.ttl_s == 300.0
     defaults.close()
     monkeypatch.setenv("SLPRNET_POSE_SEARCH_STARTS", "0")
     monkeypatch.setenv("SLPRNET_POSE_PASSES", "1")
@@ -207,7 +208,10 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_REFINE_RATIO", "0")
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION", "0.8")
     monkeypatch.setenv("SLPRNET_POSE_TRACK_DISTANCE_FACTORS", "[0.2, 0.1, 0.05]")
+    monkeypatch.setenv("SLPRNET_REQUEST_TRACKS", "0")
+    monkeypatch.setenv("SLPRNET_REQUEST_TRACK_TTL_S", "5")
     fast = make_engine(transport_model)
+    assert fast.tracks.capacity == 0 and fast.tracks.ttl_s == 5.0
     assert fast.estimator.config.icp.search_starts == 0 and fast.estimator.config.passes == 1
     assert fast.estimator.config.alternative_class_prob == 1.0 and fast.estimator.workers.workers == 1
     assert fast.estimator.config.alternative_refine_ratio == 0.0
@@ -219,6 +223,11 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
         with pytest.raises(ValueError, match="pose_track_distance_factors"):
             Settings()
     monkeypatch.delenv("SLPRNET_POSE_TRACK_DISTANCE_FACTORS")
+    for name, bad in (("SLPRNET_REQUEST_TRACKS", "-1"), ("SLPRNET_REQUEST_TRACK_TTL_S", "0")):
+        monkeypatch.setenv(name, bad)
+        with pytest.raises(ValueError, match=name.removeprefix("SLPRNET_").lower()):
+            Settings()
+        monkeypatch.delenv(name)
     monkeypatch.setenv("SLPRNET_POSE_PASSES", "0")
     with pytest.raises(ValueError, match="pose_passes"):
         Settings()

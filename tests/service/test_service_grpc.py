@@ -228,6 +228,11 @@ def test_health_and_reflection(server) -> None:
             "options.track is a StreamPoses option",
         ),
         (
+            cloud_request(SCENE.points, options=pb.EstimateOptions(track_id="cell 1")),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "track_id must be 1 to 128 characters of letters, digits and . _ : / @ -, got 'cell 1'",
+        ),
+        (
             cloud_request(np.zeros((MAX_POINTS + 1, 3))),
             grpc.StatusCode.RESOURCE_EXHAUSTED,
             "exceed the limit",
@@ -267,6 +272,7 @@ def test_health_and_reflection(server) -> None:
         "max_instances 0",
         "stop_early without max_instances",
         "track on a unary call",
+        "malformed track_id",
         "too many points",
         "no intrinsics",
         "no encoding",
@@ -348,6 +354,38 @@ def test_stream_tracking_setting_is_the_default_a_frame_overrides(tmp_path, tran
                 stub, [cloud_request(SCENE.points, frame_id="cam", options=o) for o in (asked, asked)]
             )
             assert any(d.tracked for d in got[1].result.detections)
+
+
+def test_unary_requests_of_one_track_id_track_across_front_ends(stub, server) -> None:
+    """A request naming a track_id starts from the poses of the newest answer with that id, whichever front
+    end answered it (one store in the engine): the parts that stayed put come back tracked, in the poses
+    found first; another id starts anew; a stream frame may not name one."""
+    search = pb.EstimateOptions(icp=True, track_id="cell-7/cam")
+    first = stub.EstimatePoses(cloud_request(SCENE.points, options=search), timeout=60).detections
+    assert len(first) >= 2 and not any(d.tracked for d in first)
+    again = stub.EstimatePoses(cloud_request(SCENE.points, options=search), timeout=60).detections
+    assert len(again) == len(first) and all(d.tracked for d in again)
+    for d in (d for d in again if d.score >= 0.5):
+        nearest = min(first, key=lambda f: np.linalg.norm(np.subtract(d.matrix, f.matrix)))
+        assert nearest.class_name == d.class_name and np.allclose(d.matrix, nearest.matrix, atol=2e-3)
+    r = httpx.post(
+        f"{server.url}/v1/poses",
+        content=SCENE.points.astype("<f4").tobytes(),
+        headers={"content-type": "application/octet-stream"},
+        params={"track_id": "cell-7/cam"},
+        timeout=60,
+    )
+    assert r.status_code == 200, r.text
+    assert len(r.json()["detections"]) == len(first) and all(d["tracked"] for d in r.json()["detections"])
+    fresh = pb.EstimateOptions(icp=True, track_id="cell-8/cam")
+    other = stub.EstimatePoses(cloud_request(SCENE.points, options=fresh), timeout=60).detections
+    assert len(other) == len(first) and not any(d.tracked for d in other)
+    untracked = stub.EstimatePoses(cloud_request(SCENE.points, options=pb.EstimateOptions()), timeout=60)
+    assert not any(d.tracked for d in untracked.detections)
+    (reply,) = stream_lock_step(stub, [cloud_request(SCENE.points, options=search)])
+    assert reply.WhichOneof("outcome") == "error"
+    assert reply.error.code == grpc.StatusCode.INVALID_ARGUMENT.value[0]
+    assert "options.track_id is an EstimatePoses option" in reply.error.message
 
 
 def test_stream_of_one_process_estimates_one_frame_at_a_time(stub, server) -> None:
