@@ -523,7 +523,9 @@ class PoseEstimator:
 
         def track(inst: Instance, index: int, prior: PosePrior) -> Instance | None:
             spec, surface = self._class_surface(index)
-            result = track_pose(scene, prior.R, prior.t, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
+            result = track_pose(
+                scene, prior.R, prior.t, inst.t, surface, spec.diameter_m, spec.symmetry, icp, prior.converged
+            )
             if result is None:
                 return None
             kept = as_class(inst, index, surface, result)
@@ -612,6 +614,7 @@ class PoseEstimator:
                 detected.visibility,
                 found.score if found.track is None else found.track.searched_score,
                 0 if found.track is None else found.track.frames,
+                found.refinement.converged,
             )
             for detected, found in done
         ]

@@ -579,6 +579,7 @@ def track_pose(
     diameter_m: float,
     symmetry: Symmetry,
     config: IcpConfig,
+    converged: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
     """A pose from an earlier frame, ``(R (3, 3), t (3,))``, refined onto this scene (ICP over the stages
     :attr:`IcpConfig.track_distance_factors`) and judged as a search candidate is: by the depth test over
@@ -594,8 +595,9 @@ def track_pose(
     Returns:
         ``(R, t, refinement, support)`` as :func:`refine_search`; when the earlier pose itself scores
         better in the depth test than its refinement, that pose, unmoved, with ``refinement`` the ICP's
-        method, no fitness or RMSE, ``converged`` True (the pose is an ICP fit of an earlier frame). None
-        when too few scene points lie near ``centre`` to judge any pose.
+        method, no fitness or RMSE, and ``converged`` as given: whether the earlier frame's refinement
+        that left the pose was accepted. None when too few scene points lie near ``centre`` to judge any
+        pose.
     """
     judged = _judged_crop(scene, np.asarray(centre, dtype=np.float64), diameter_m, config)
     if judged is None:
@@ -610,7 +612,7 @@ def track_pose(
     unmoved = _judge(R0, t0, rays, tolerance, surface, config)
     samples = len(surface.points)
     if unmoved.score(config.violation_weight, samples) > refined[3].score(config.violation_weight, samples):
-        return R0, t0, Refinement(refined[2].method, None, None, True), unmoved
+        return R0, t0, Refinement(refined[2].method, None, None, bool(converged)), unmoved
     return refined
 
 

@@ -540,7 +540,8 @@ class Refinement:
         converged: the refined pose was accepted; False means ICP was not run, diverged or lacked points,
             and the returned pose is the network's. A tracked instance (:attr:`Instance.track`) may keep
             an earlier frame's refined pose that this frame's depth data confirms better than its
-            refinement: converged, without fitness or RMSE.
+            refinement: without fitness or RMSE, converged as that earlier refinement was
+            (:attr:`PosePrior.converged`).
     """
 
     method: str
@@ -629,6 +630,8 @@ class PosePrior:
             frame after frame.
         tracked_frames: frames in a row the pose has been carried over since that search
             (:attr:`PostprocessConfig.track_max_frames`).
+        converged: whether the refinement that left this pose was accepted (:attr:`Refinement.converged`):
+            a tracked part whose pose is kept unmoved reports it again.
     """
 
     class_name: str
@@ -638,6 +641,7 @@ class PosePrior:
     detected_visibility: float
     searched_score: float
     tracked_frames: int = 0
+    converged: bool = True
 
     def __post_init__(self) -> None:
         R, t, c = (np.asarray(v, dtype=np.float64) for v in (self.R, self.t, self.detected_t))
@@ -663,6 +667,9 @@ class PosePrior:
         frames = self.tracked_frames
         if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 0:
             raise ValueError(f"a prior's tracked_frames must be a non-negative integer, got {frames!r}")
+        if not isinstance(self.converged, (bool, np.bool_)):
+            raise ValueError(f"a prior's converged must be True or False, got {self.converged!r}")
+        object.__setattr__(self, "converged", bool(self.converged))
         object.__setattr__(self, "R", R)
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "detected_t", c)

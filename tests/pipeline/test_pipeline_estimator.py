@@ -447,6 +447,12 @@ def test_priors_track_parts_that_stayed_and_search_the_rest(scene, searched: lis
         PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 0.5, 1.5)
     with pytest.raises(ValueError, match=r"tracked_frames must be a non-negative integer, got 1.5"):
         PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 0.5, 1.0, 1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"converged must be True or False, got 'yes'"):
+        PosePrior("bunny", np.eye(3), np.zeros(3), np.zeros(3), 0.5, 1.0, 0, "yes")  # type: ignore[arg-type]
+    # A prior remembers whether the refinement that left it was accepted.
+    assert all(
+        p.converged == i.refinement.converged for p, i in zip(first.priors, first.instances, strict=False)
+    )
     with pytest.raises(ValueError, match=r"priors must be a list of PosePrior values, got generator"):
         est.estimate(pts, EstimateOptions(priors=(p for p in first.priors)))  # type: ignore[arg-type]
     # A part its search scored low for is searched again once the network sees more of it (uncovered),

@@ -345,11 +345,11 @@ def test_track_pose_refines_over_its_own_stages(catalog) -> None:
 def test_track_pose_keeps_an_earlier_pose_its_refinement_would_make_worse(catalog) -> None:
     """Parts at their true pose, a neighbour resting on them: ICP from the truth often slides a little
     onto the neighbour's points, to a pose the depth test confirms less. ``track_pose`` then keeps the
-    earlier pose itself (unmoved, converged, no fitness), so it never returns a pose the depth data
+    earlier pose itself (unmoved, converged as given, no fitness), so it never returns a pose the depth data
     confirms less than the one it was given, judged around a network centre 1 cm off."""
     rng = np.random.default_rng(0)
     config = IcpConfig()
-    kept_unmoved = 0
+    kept_unmoved = reported_unconverged = 0
     for _ in range(8):
         part, neighbour = catalog.get(str(rng.choice(["bracket", "bunny", "gear"]))), catalog.get("brick")
         R, t = axis_angle_to_matrix(rng.normal(size=3)), np.array([0.0, 0.0, 0.6])
@@ -377,7 +377,14 @@ def test_track_pose_keeps_an_earlier_pose_its_refinement_would_make_worse(catalo
             kept_unmoved += 1
             assert np.array_equal(R1, R) and np.array_equal(t1, t) and refinement.converged
             assert support == given
+            # An earlier pose whose own refinement had been rejected is reported so when kept.
+            again = track_pose(scene, R, t, centre, surface, part.diameter_m, part.symmetry, config, False)
+            assert again is not None
+            if again[2].fitness is None:
+                assert not again[2].converged
+                reported_unconverged += 1
     assert 0 < kept_unmoved < 8, kept_unmoved  # both ways happen in these scenes
+    assert reported_unconverged > 0
 
 
 def test_search_gives_up_on_an_empty_neighbourhood(bunny) -> None:
