@@ -14,6 +14,10 @@ one after the other on the same depth frame (a camera that has not moved, a bin 
 - ``pick searched`` / ``pick tracked``: a robot's pick request (``max_instances=1, min_score=0.5,
   stop_early``) on the first frame, and on the next one with its priors.
 
+``--track-passes N`` asks every frame that starts from priors (``tracked``, ``tracked again``, ``other
+bin's priors``, ``pick tracked``) for N network passes (:attr:`EstimateOptions.passes`), the searched
+frames keeping the default.
+
 Prints and writes (``--out``) per setting the Siléane AP over the bins (:func:`slprnet.evaluation.runner.
 evaluate`'s protocol), the share of detections tracked, and the median seconds per bin; the pick rows
 also the share of bins whose part is in a correct pose (``pick_requests.py``'s test).
@@ -67,7 +71,17 @@ def main() -> None:
         help="ICP stages that refine a prior, x diameter, comma-separated (IcpConfig.track_distance_factors; "
         "'0.2,0.1,0.05' are a search candidate's)",
     )
+    parser.add_argument(
+        "--track-passes",
+        type=int,
+        default=None,
+        help="network passes of the frames given priors (EstimateOptions.passes; default: the estimator's)",
+    )
     args = parser.parse_args()
+    try:
+        EstimateOptions(passes=args.track_passes)
+    except ValueError as error:
+        parser.error(f"--track-passes: {error}")
     try:
         stages = tuple(float(f) for f in args.track_distance_factors.split(","))
         config = PostprocessConfig(icp=IcpConfig(track_distance_factors=stages))
@@ -85,9 +99,16 @@ def main() -> None:
         scene: Scene, priors: list[PosePrior] | None, **options: Any
     ) -> tuple[EstimateResult, float]:
         fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
+        passes = None if priors is None else args.track_passes
         start = time.perf_counter()
         result = estimator.estimate_depth(
-            scene.depth, fx, fy, cx, cy, scene.depth_scale, EstimateOptions(priors=priors, **options)
+            scene.depth,
+            fx,
+            fy,
+            cx,
+            cy,
+            scene.depth_scale,
+            EstimateOptions(priors=priors, passes=passes, **options),
         )
         return result, time.perf_counter() - start
 
@@ -143,7 +164,13 @@ def main() -> None:
             f"median {row['median_seconds']:.2f} s/bin{pick}"
         )
     if args.out is not None:
-        summary = {"data": str(args.data), "scenes": n, "track_distance_factors": list(stages), "rows": rows}
+        summary = {
+            "data": str(args.data),
+            "scenes": n,
+            "track_distance_factors": list(stages),
+            "track_passes": args.track_passes,
+            "rows": rows,
+        }
         args.out.write_text(json.dumps(summary, indent=2) + "\n")
 
 

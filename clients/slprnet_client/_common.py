@@ -33,6 +33,8 @@ MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 # The server's track ids (service.core.tracks.TRACK_ID_PATTERN), checked before sending; the SDK installs
 # without the service, so the pattern is restated here.
 _TRACK_ID = re.compile(r"^[A-Za-z0-9._:/@-]{1,128}$")
+# The server's most network passes per request (slprnet.pipeline.types.MAX_PASSES), restated likewise.
+MAX_PASSES = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -106,6 +108,8 @@ class EstimateOptions:
             between requests; each request starts from the poses of the server's newest answer to a request
             with the same ``track_id`` and searches only the parts that moved or appeared (1 to 128
             letters, digits and ``. _ : / @ -``; None: no tracking).
+        passes: network passes, 1 to 16 (None: the server's, 3): 1 halves a tracked pick request's time
+            but finds fewer parts of a whole frame.
     """
 
     frame_id: str = "camera"
@@ -118,6 +122,7 @@ class EstimateOptions:
     stop_early: bool = False
     track: bool | None = None
     track_id: str | None = None
+    passes: int | None = None
 
     @classmethod
     def build(
@@ -132,6 +137,7 @@ class EstimateOptions:
         stop_early: bool = False,
         track: bool | None = None,
         track_id: str | None = None,
+        passes: int | None = None,
     ) -> EstimateOptions:
         """Check and normalise options.
 
@@ -163,6 +169,10 @@ class EstimateOptions:
             raise ValueError("stop_early needs max_instances: the count of parts to stop at")
         if track is not None and not isinstance(track, bool):
             raise ValueError(f"track must be True, False or None, got {track!r}")
+        if passes is not None and (
+            isinstance(passes, bool) or not isinstance(passes, int) or not 1 <= passes <= MAX_PASSES
+        ):
+            raise ValueError(f"passes must be a whole number from 1 to {MAX_PASSES}, got {passes!r}")
         if track_id is not None and not (isinstance(track_id, str) and _TRACK_ID.fullmatch(track_id)):
             raise ValueError(
                 f"track_id must be 1 to 128 characters of letters, digits and . _ : / @ -, got {track_id!r}"
@@ -178,6 +188,7 @@ class EstimateOptions:
             stop_early=stop_early,
             track=track,
             track_id=track_id,
+            passes=passes,
         )
 
     def query(self) -> dict[str, str]:
@@ -199,6 +210,8 @@ class EstimateOptions:
             params["icp"] = "true" if self.icp else "false"
         if self.track_id is not None:
             params["track_id"] = self.track_id
+        if self.passes is not None:
+            params["passes"] = str(self.passes)
         return params
 
 

@@ -88,6 +88,8 @@ def _proto_options(options: EstimateOptions) -> Any:
         msg.track = options.track
     if options.track_id is not None:
         msg.track_id = options.track_id
+    if options.passes is not None:
+        msg.passes = options.passes
     return msg
 
 

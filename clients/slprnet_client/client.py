@@ -119,6 +119,7 @@ def _option_dict(options: EstimateOptions) -> dict[str, Any]:
         "stop_early": options.stop_early,
         "track": options.track,
         "track_id": options.track_id,
+        "passes": options.passes,
     }
 
 
@@ -207,6 +208,7 @@ class PoseClient(_ClientBase):
         icp: bool | None = None,
         stop_early: bool = False,
         track_id: str | None = None,
+        passes: int | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """Poses of the instances in a point cloud.
@@ -225,6 +227,8 @@ class PoseClient(_ClientBase):
             track_id: a name for a camera that stays put between requests: the server starts from the
                 poses of its newest answer with the same ``track_id``, refining the parts that stayed put
                 instead of searching them (``Detection.tracked``). Leave it out for a moving camera.
+            passes: network passes, 1 to 16 (default: the server's, 3): 1 halves a tracked pick
+                request's time but finds fewer parts of a whole frame.
             timeout: seconds for this call (default: the client's).
 
         Raises:
@@ -232,7 +236,16 @@ class PoseClient(_ClientBase):
             PoseServiceError: the server refused the request or could not be reached.
         """
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
+            frame_id,
+            roi,
+            classes,
+            max_instances,
+            min_score,
+            max_depth,
+            icp,
+            stop_early,
+            track_id=track_id,
+            passes=passes,
         )
         data, n = encode_cloud(points)
         result: PoseResult = self._t.estimate_cloud(data, n, options, timeout)
@@ -253,6 +266,7 @@ class PoseClient(_ClientBase):
         icp: bool | None = None,
         stop_early: bool = False,
         track_id: str | None = None,
+        passes: int | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """Poses of the instances in a depth image.
@@ -269,7 +283,16 @@ class PoseClient(_ClientBase):
             PoseServiceError: the server refused the request or could not be reached.
         """
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
+            frame_id,
+            roi,
+            classes,
+            max_instances,
+            min_score,
+            max_depth,
+            icp,
+            stop_early,
+            track_id=track_id,
+            passes=passes,
         )
         prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
         assert prepared.depth is not None
@@ -320,6 +343,7 @@ class PoseClient(_ClientBase):
         icp: bool | None = None,
         stop_early: bool = False,
         track: bool | None = None,
+        passes: int | None = None,
     ) -> Iterator[StreamResult]:
         """Send frames and yield one :class:`StreamResult` per answered frame, as results arrive.
 
@@ -342,7 +366,7 @@ class PoseClient(_ClientBase):
             PoseServiceError: the stream itself failed (e.g. the server went away).
         """
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track, passes=passes
         )
         prepared = (_prepare_frame(f, i, intrinsics, depth_scale, options) for i, f in enumerate(frames))
         if self.transport == "grpc":
@@ -437,11 +461,21 @@ class AsyncPoseClient(_ClientBase):
         icp: bool | None = None,
         stop_early: bool = False,
         track_id: str | None = None,
+        passes: int | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """See :meth:`PoseClient.estimate`."""
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
+            frame_id,
+            roi,
+            classes,
+            max_instances,
+            min_score,
+            max_depth,
+            icp,
+            stop_early,
+            track_id=track_id,
+            passes=passes,
         )
         data, n = encode_cloud(points)
         result: PoseResult = await self._t.estimate_cloud(data, n, options, timeout)
@@ -462,11 +496,21 @@ class AsyncPoseClient(_ClientBase):
         icp: bool | None = None,
         stop_early: bool = False,
         track_id: str | None = None,
+        passes: int | None = None,
         timeout: float | None = None,
     ) -> PoseResult:
         """See :meth:`PoseClient.estimate_depth`."""
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track_id=track_id
+            frame_id,
+            roi,
+            classes,
+            max_instances,
+            min_score,
+            max_depth,
+            icp,
+            stop_early,
+            track_id=track_id,
+            passes=passes,
         )
         prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
         assert prepared.depth is not None
@@ -511,10 +555,11 @@ class AsyncPoseClient(_ClientBase):
         icp: bool | None = None,
         stop_early: bool = False,
         track: bool | None = None,
+        passes: int | None = None,
     ) -> AsyncIterator[StreamResult]:
         """See :meth:`PoseClient.stream`."""
         options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track
+            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track, passes=passes
         )
 
         async def prepared() -> AsyncIterator[_Prepared]:

@@ -19,6 +19,7 @@ from service.core.errors import InvalidInput, NotReady, Unauthorized
 from service.core.tracks import TRACK_ID_PATTERN
 from service.settings import Settings
 from slprnet.pipeline.estimator import EstimateOptions
+from slprnet.pipeline.types import MAX_PASSES
 
 API_KEY_HEADER = "X-API-Key"
 
@@ -108,6 +109,16 @@ def pose_options(
     frame_id: Annotated[
         str, Query(max_length=256, description="echoed in the response (ROS header.frame_id)")
     ] = "camera",
+    passes: Annotated[
+        int | None,
+        Query(
+            ge=1,
+            le=MAX_PASSES,
+            description="network passes (resamplings of the cloud the network votes on; default: the "
+            "server's SLPRNET_POSE_PASSES, 3): 1 halves a tracked pick request's time, but finds fewer "
+            "parts of a whole frame",
+        ),
+    ] = None,
 ) -> EstimateOptions:
     names = _split(classes)
     return EstimateOptions(
@@ -119,6 +130,7 @@ def pose_options(
         max_depth=max_depth,
         min_score=min_score,
         stop_early=stop_early,
+        passes=passes,
     )
 
 

@@ -13,6 +13,7 @@ from service.api.schemas import ModelInfoResponse, PoseResponse
 from service.core.errors import InvalidInput
 from service.grpc_api.generated import pose_estimation_pb2 as pb
 from slprnet.pipeline.estimator import EstimateOptions
+from slprnet.pipeline.types import MAX_PASSES
 
 DEPTH_ENCODINGS = {
     pb.DEPTH_ENCODING_PNG: "png",
@@ -30,6 +31,10 @@ def options_from_proto(request: Any) -> EstimateOptions:
         roi = [lo.x, lo.y, lo.z, hi.x, hi.y, hi.z]
     if o.HasField("max_instances") and o.max_instances < 1:
         raise InvalidInput("options.max_instances must be at least 1 (leave it unset for no cap)")
+    if o.HasField("passes") and not 1 <= o.passes <= MAX_PASSES:
+        raise InvalidInput(
+            f"options.passes must lie in 1..{MAX_PASSES}, got {o.passes} (leave it unset for the server's)"
+        )
     return EstimateOptions(
         roi=roi,
         classes=list(o.classes) or None,
@@ -39,6 +44,7 @@ def options_from_proto(request: Any) -> EstimateOptions:
         max_depth=o.max_depth if o.HasField("max_depth") else None,
         min_score=o.min_score if o.HasField("min_score") else None,
         stop_early=o.stop_early,
+        passes=o.passes if o.HasField("passes") else None,
     )
 
 

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from slprnet.cli.errors import CliError
+from slprnet.pipeline.types import MAX_PASSES
 
 WIDTH, HEIGHT = 640, 480
 FX = FY = 554.0  # ~60 degrees horizontal field of view
@@ -71,6 +72,12 @@ def register(parser: argparse.ArgumentParser) -> None:
         "--stop-early",
         action="store_true",
         help="a pick request: stop once --max-instances parts reach --min-score (see the API's stop_early)",
+    )
+    parser.add_argument(
+        "--passes",
+        type=int,
+        default=None,
+        help=f"network passes per request, 1 to {MAX_PASSES} (default: the server's)",
     )
     parser.add_argument(
         "--track-id",
@@ -173,6 +180,9 @@ class _Clients:
         if args.track_id is not None:
             self.params["track_id"] = args.track_id
             options.track_id = args.track_id
+        if args.passes is not None:
+            self.params["passes"] = args.passes
+            options.passes = args.passes
         self.png = png
         self.httpx = httpx
         self.local = threading.local()
@@ -344,6 +354,8 @@ def _bench(args: argparse.Namespace) -> int:
         raise CliError(f"--max-instances must be at least 1, got {args.max_instances}")
     if args.stop_early and args.max_instances is None:
         raise CliError("--stop-early needs --max-instances: the count of parts to stop at")
+    if args.passes is not None and not 1 <= args.passes <= MAX_PASSES:
+        raise CliError(f"--passes must lie in 1..{MAX_PASSES}, got {args.passes}")
     if args.track_id is not None:
         from service.core.tracks import check_track_id
 
@@ -379,6 +391,7 @@ def _bench(args: argparse.Namespace) -> int:
                 "min_score": args.min_score,
                 "stop_early": args.stop_early,
                 "track_id": args.track_id,
+                "passes": args.passes,
             },
         }
         for _ in range(args.warmup):
@@ -417,6 +430,8 @@ def _bench(args: argparse.Namespace) -> int:
         print(f"request: max_instances {args.max_instances}, min_score {args.min_score}{stop}")
     if args.track_id is not None:
         print(f"single requests tracked as {args.track_id!r}")
+    if args.passes is not None:
+        print(f"network passes per request: {args.passes}")
     for name, lat in (("HTTP", h), ("gRPC", g)):
         share = lat["tracked_fraction"]
         print(

@@ -244,16 +244,18 @@ class PoseEstimator:
             t_pre.append(_ms(start))
 
         # Extra resamplings of each cloud ride in the same network call: more votes per part, so fewer
-        # sparsely sampled parts fall below the clustering's min_support.
-        passes = self.config.passes
+        # sparsely sampled parts fall below the clustering's min_support. Each cloud has its own count
+        # (EstimateOptions.passes), so cloud b's rows are batch[starts[b] : starts[b + 1]].
         batch = []
-        for p in pre:
+        starts = [0]
+        for p, o in zip(pre, opts, strict=True):
             batch.append(p.sampled)
-            for extra in range(1, passes):
+            for extra in range(1, self.config.passes if o.passes is None else o.passes):
                 idx = resample_indices(
                     len(p.full), self.model_info.n_points, self.config.resample_seed + extra
                 )
                 batch.append(p.full[idx].astype(np.float32))
+            starts.append(len(batch))
         start = time.perf_counter()
         outputs = self._infer(np.stack(batch))
         t_inf = _ms(start)
@@ -261,9 +263,8 @@ class PoseEstimator:
         results = []
         for b, (p, o, keep) in enumerate(zip(pre, opts, filters, strict=True)):
             searched = o.icp and self.config.icp.search_starts > 0
-            votes, voters = merge_passes(
-                outputs[b * passes : (b + 1) * passes], batch[b * passes : (b + 1) * passes]
-            )
+            rows = slice(starts[b], starts[b + 1])
+            votes, voters = merge_passes(outputs[rows], batch[rows])
             start = time.perf_counter()
             instances = postprocess(
                 votes,

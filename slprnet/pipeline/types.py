@@ -28,6 +28,9 @@ from slprnet.pipeline.preprocess import roi_tuple
 
 # Keys of the ONNX model's metadata_props (docs/ARCHITECTURE.md, "ONNX metadata").
 METADATA_KEYS = ("name", "version", "class_names", "symmetries", "n_points", "k", "units", "config_hash")
+# Most network passes a request may ask for: each is one more cloud in the network's batch, and 16 already
+# take ~5x the default three's inference time for little more than the votes three give.
+MAX_PASSES = 16
 
 
 @dataclass(frozen=True)
@@ -514,6 +517,10 @@ class EstimateOptions:
             unsearched, while the depth data still confirms it (:attr:`PostprocessConfig.track_keep_ratio`).
             A static bin seen frame after frame is then searched once. Used only with the search (see
             ``stop_early``).
+        passes: network passes for this cloud (:attr:`PostprocessConfig.passes`, which None leaves in
+            force): resamplings of the cloud the network votes on, 1 to 16. One pass halves a tracked pick
+            request's time and found its part as correctly on 12 mixed test bins, but it finds fewer parts
+            of a whole frame (``benchmarks/model/README.md``).
     """
 
     roi: Any = None
@@ -525,6 +532,16 @@ class EstimateOptions:
     min_score: float | None = None
     stop_early: bool = False
     priors: Sequence[PosePrior] | None = None
+    passes: int | None = None
+
+    def __post_init__(self) -> None:
+        passes = self.passes
+        if passes is not None and (
+            isinstance(passes, bool)
+            or not isinstance(passes, (int, np.integer))
+            or not 1 <= passes <= MAX_PASSES
+        ):
+            raise ValueError(f"passes must be a whole number from 1 to {MAX_PASSES}, got {passes!r}")
 
 
 @dataclass(frozen=True)

@@ -101,10 +101,15 @@ def test_options_reach_the_server(url, api_key, scene) -> None:
         one = client.estimate(scene.points, max_instances=1)
         pick = client.estimate(scene.points, max_instances=1, min_score=0.0, stop_early=True)
         left = client.estimate(scene.points, roi=((-1.0, -1.0, 0.0), (-0.05, 1.0, 2.0)), icp=False)
+        votes = [
+            sum(d.support for d in client.estimate(scene.points, icp=False, passes=n).detections)
+            for n in (1, 3)
+        ]
         with pytest.raises(PoseServiceError) as info:
             client.estimate(scene.points, classes=["no-such-class"])
     assert len(one.detections) == len(pick.detections) == 1
     assert left.detections and all(d.position[0] < 0.0 for d in left.detections)
+    assert votes[1] > 2 * votes[0] > 0  # one network pass: a third of the votes
     assert "no-such-class" in info.value.detail
 
 
@@ -151,6 +156,8 @@ def test_malformed_input_fails_before_sending(url, api_key) -> None:
             client.estimate(np.zeros((40, 3)), stop_early=True)
         with pytest.raises(ValueError, match="track_id must be 1 to 128 characters"):
             client.estimate(np.zeros((40, 3)), track_id="bin camera")
+        with pytest.raises(ValueError, match="passes must be a whole number from 1 to 16, got 0"):
+            client.estimate(np.zeros((40, 3)), passes=0)
 
 
 def test_api_key_is_required_and_sent(url, api_key, scene) -> None:

@@ -488,6 +488,17 @@ def test_passes_merge_votes_in_one_network_call(scene) -> None:
     assert all(m > 2 * a for m, a in zip(merged, alone, strict=True)), (merged, alone)
     with pytest.raises(ValueError, match="passes must be >= 1"):
         PostprocessConfig(passes=0)
+    # A request's own count, per cloud of a batch (the oracle samples anew on every call: compare totals).
+    runner.batch_sizes.clear()
+    both = est.estimate_batch(
+        [scene[0].points, scene[0].points], [EstimateOptions(icp=False, passes=1), EstimateOptions(icp=False)]
+    )
+    assert runner.batch_sizes == [1 + 3]
+    votes = [sum(i.support for i in r.instances) for r in both]
+    assert votes[1] > 2 * votes[0] > 0, votes
+    for bad in (0, 17, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=rf"passes must be a whole number from 1 to 16, got {bad!r}"):
+            EstimateOptions(passes=bad)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="alternative_choice must be 'searched' or 'refined', got 'best'"):
         PostprocessConfig(alternative_choice="best")
 

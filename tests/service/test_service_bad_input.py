@@ -189,6 +189,15 @@ CASES = [
     ),
     ("negative max_depth", "/v1/poses", RAW, GOOD, {"max_depth": "-1"}, 422, "max_depth must be a positive"),
     (
+        "passes 0",
+        "/v1/poses",
+        RAW,
+        GOOD,
+        {"passes": "0"},
+        422,
+        "'passes': Input should be greater than or equal to 1",
+    ),
+    (
         "malformed track_id",
         "/v1/poses",
         RAW,

@@ -50,6 +50,8 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
             "--stop-early",
             "--track-id",
             "bench-cam",
+            "--passes",
+            "1",
             "--json",
         )
     finally:
@@ -62,6 +64,7 @@ def test_bench_reports_latency_throughput_stream_and_the_server_stages(tmp_path:
         "min_score": None,
         "stop_early": True,
         "track_id": "bench-cam",
+        "passes": 1,
     }
     for key in ("http_latency_ms", "grpc_latency_ms"):
         lat = report[key]
@@ -89,6 +92,8 @@ def test_bench_refuses_bad_arguments_and_an_unreachable_server() -> None:
     assert proc.returncode != 0 and "must be positive" in proc.stderr, proc.stderr
     proc = bench("--stop-early")
     assert proc.returncode != 0 and "--stop-early needs --max-instances" in proc.stderr, proc.stderr
+    proc = bench("--passes", "0")
+    assert proc.returncode != 0 and "--passes must lie in 1..16, got 0" in proc.stderr, proc.stderr
     proc = bench("--track-id", "bin camera")
     assert proc.returncode != 0 and "--track-id: track_id must be 1 to 128" in proc.stderr, proc.stderr
     proc = bench("--http", "http://127.0.0.1:9", "--requests", "1")

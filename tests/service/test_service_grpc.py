@@ -140,6 +140,25 @@ def test_options_are_applied(stub) -> None:
     assert len(reply.detections) == 1
 
 
+def test_passes_reach_both_front_ends(stub, server) -> None:
+    """A request's network passes: one pass gives the parts a third of the server's three passes' votes,
+    the same over HTTP and gRPC."""
+    one = stub.EstimatePoses(
+        cloud_request(SCENE.points, options=pb.EstimateOptions(icp=False, passes=1)), timeout=60
+    )
+    three = stub.EstimatePoses(cloud_request(SCENE.points), timeout=60)
+    assert len(one.detections) >= 2 and len(three.detections) >= 2
+    assert sum(d.support for d in three.detections) > 2 * sum(d.support for d in one.detections)
+    r = httpx.post(
+        f"{server.url}/v1/poses",
+        content=SCENE.points.astype("<f4").tobytes(),
+        headers={"content-type": "application/octet-stream"},
+        params={"icp": "false", "passes": "1"},
+        timeout=60,
+    )
+    assert detections(one) == http_detections(r.json())
+
+
 def test_model_info_matches_http(stub, server) -> None:
     info = stub.GetModelInfo(pb.GetModelInfoRequest(), timeout=10)
     http = httpx.get(f"{server.url}/v1/models", timeout=10).json()
@@ -228,6 +247,11 @@ def test_health_and_reflection(server) -> None:
             "options.track is a StreamPoses option",
         ),
         (
+            cloud_request(SCENE.points, options=pb.EstimateOptions(passes=17)),
+            grpc.StatusCode.INVALID_ARGUMENT,
+            "options.passes must lie in 1..16, got 17",
+        ),
+        (
             cloud_request(SCENE.points, options=pb.EstimateOptions(track_id="cell 1")),
             grpc.StatusCode.INVALID_ARGUMENT,
             "track_id must be 1 to 128 characters of letters, digits and . _ : / @ -, got 'cell 1'",
@@ -272,6 +296,7 @@ def test_health_and_reflection(server) -> None:
         "max_instances 0",
         "stop_early without max_instances",
         "track on a unary call",
+        "passes 17",
         "malformed track_id",
         "too many points",
         "no intrinsics",

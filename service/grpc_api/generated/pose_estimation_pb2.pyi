@@ -85,7 +85,7 @@ class Box(_message.Message):
     def __init__(self, min: _Optional[_Union[Vector3, _Mapping]] = ..., max: _Optional[_Union[Vector3, _Mapping]] = ...) -> None: ...
 
 class EstimateOptions(_message.Message):
-    __slots__ = ("roi", "classes", "max_instances", "icp", "max_depth", "min_score", "stop_early", "track", "track_id")
+    __slots__ = ("roi", "classes", "max_instances", "icp", "max_depth", "min_score", "stop_early", "track", "track_id", "passes")
     ROI_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     MAX_INSTANCES_FIELD_NUMBER: _ClassVar[int]
@@ -95,6 +95,7 @@ class EstimateOptions(_message.Message):
     STOP_EARLY_FIELD_NUMBER: _ClassVar[int]
     TRACK_FIELD_NUMBER: _ClassVar[int]
     TRACK_ID_FIELD_NUMBER: _ClassVar[int]
+    PASSES_FIELD_NUMBER: _ClassVar[int]
     roi: Box
     classes: _containers.RepeatedScalarFieldContainer[str]
     max_instances: int
@@ -104,7 +105,8 @@ class EstimateOptions(_message.Message):
     stop_early: bool
     track: bool
     track_id: str
-    def __init__(self, roi: _Optional[_Union[Box, _Mapping]] = ..., classes: _Optional[_Iterable[str]] = ..., max_instances: _Optional[int] = ..., icp: _Optional[bool] = ..., max_depth: _Optional[float] = ..., min_score: _Optional[float] = ..., stop_early: _Optional[bool] = ..., track: _Optional[bool] = ..., track_id: _Optional[str] = ...) -> None: ...
+    passes: int
+    def __init__(self, roi: _Optional[_Union[Box, _Mapping]] = ..., classes: _Optional[_Iterable[str]] = ..., max_instances: _Optional[int] = ..., icp: _Optional[bool] = ..., max_depth: _Optional[float] = ..., min_score: _Optional[float] = ..., stop_early: _Optional[bool] = ..., track: _Optional[bool] = ..., track_id: _Optional[str] = ..., passes: _Optional[int] = ...) -> None: ...
 
 class EstimatePosesRequest(_message.Message):
     __slots__ = ("cloud", "depth", "options", "frame_id")
