@@ -16,7 +16,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from slprnet.pipeline.parallel import available_cpus
 from slprnet.pipeline.preprocess import roi_tuple
-from slprnet.pipeline.types import IcpConfig, PostprocessConfig
+from slprnet.pipeline.types import MAX_PASSES, IcpConfig, PostprocessConfig
 
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
 MB = 1024 * 1024
@@ -106,6 +106,10 @@ class Settings(BaseSettings):
             <slprnet.pipeline.types.IcpConfig.track_distance_factors>`): the last stage alone by default;
             a cell whose parts get nudged between frames by more than a centimetre can give the coarse
             stages back, each a generalized ICP per tracked part.
+        pose_track_verify_ratio: a tracked part whose earlier pose, unmoved, scores at least this fraction
+            of its searched score in the new frame is kept without ICP (:attr:`PostprocessConfig.
+            track_verify_ratio <slprnet.pipeline.types.PostprocessConfig.track_verify_ratio>`; 0 refines
+            every tracked part).
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
             model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
             ``none``, or six comma-separated numbers ``xmin,ymin,zmin,xmax,ymax,zmax`` (camera frame,
@@ -148,10 +152,11 @@ class Settings(BaseSettings):
     pose_alternative_skip_fraction: float = Field(
         default=PostprocessConfig().alternative_skip_fraction, ge=0.0, le=1.0
     )
-    pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=16)
+    pose_passes: int = Field(default=PostprocessConfig().passes, ge=1, le=MAX_PASSES)
     pose_track_distance_factors: tuple[PositiveFloat, ...] = Field(
         default=IcpConfig().track_distance_factors, min_length=1, max_length=8
     )
+    pose_track_verify_ratio: float = Field(default=PostprocessConfig().track_verify_ratio, ge=0.0, le=1.0)
     default_roi: str = "model"
 
     @field_validator("processes")

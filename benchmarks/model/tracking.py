@@ -72,6 +72,13 @@ def main() -> None:
         "'0.2,0.1,0.05' are a search candidate's)",
     )
     parser.add_argument(
+        "--track-verify-ratio",
+        type=float,
+        default=PostprocessConfig().track_verify_ratio,
+        help="keep a prior unmoved, without ICP, when it scores this fraction of its searched score "
+        "(PostprocessConfig.track_verify_ratio; 0: refine every prior)",
+    )
+    parser.add_argument(
         "--track-passes",
         type=int,
         default=None,
@@ -84,9 +91,11 @@ def main() -> None:
         parser.error(f"--track-passes: {error}")
     try:
         stages = tuple(float(f) for f in args.track_distance_factors.split(","))
-        config = PostprocessConfig(icp=IcpConfig(track_distance_factors=stages))
+        config = PostprocessConfig(
+            track_verify_ratio=args.track_verify_ratio, icp=IcpConfig(track_distance_factors=stages)
+        )
     except ValueError as error:
-        parser.error(f"--track-distance-factors: {error}")
+        parser.error(f"--track-distance-factors / --track-verify-ratio: {error}")
     dataset = load_dataset(args.data)
     n = min(args.scenes, len(dataset))
     if n < 2:
@@ -169,6 +178,7 @@ def main() -> None:
             "scenes": n,
             "track_distance_factors": list(stages),
             "track_passes": args.track_passes,
+            "track_verify_ratio": args.track_verify_ratio,
             "rows": rows,
         }
         args.out.write_text(json.dumps(summary, indent=2) + "\n")

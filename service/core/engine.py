@@ -137,6 +137,7 @@ def build_estimator(settings: Settings, quiet: bool = False) -> tuple[PoseEstima
             alternative_class_prob=settings.pose_alternative_class_prob,
             alternative_refine_ratio=settings.pose_alternative_refine_ratio,
             alternative_skip_fraction=settings.pose_alternative_skip_fraction,
+            track_verify_ratio=settings.pose_track_verify_ratio,
             icp=IcpConfig(
                 search_starts=settings.pose_search_starts,
                 track_distance_factors=settings.pose_track_distance_factors,

@@ -21,7 +21,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance, track_pose
+from slprnet.pipeline.hypotheses import (
+    DepthSupport,
+    SearchOutcome,
+    refine_search,
+    search_instance,
+    track_pose,
+)
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
@@ -524,8 +530,28 @@ class PoseEstimator:
 
         def track(inst: Instance, index: int, prior: PosePrior) -> Instance | None:
             spec, surface = self._class_surface(index)
+            accept: Callable[[DepthSupport], bool] | None = None
+            if self.config.track_verify_ratio > 0:
+                # The same score the kept instance gets (as_class), against the same searched score.
+                floor, facing = (
+                    self.config.track_verify_ratio * prior.searched_score,
+                    self._min_facing(surface),
+                )
+
+                def accept(support: DepthSupport) -> bool:
+                    return support.confirmed_fraction(icp.violation_weight, facing) >= floor
+
             result = track_pose(
-                scene, prior.R, prior.t, inst.t, surface, spec.diameter_m, spec.symmetry, icp, prior.converged
+                scene,
+                prior.R,
+                prior.t,
+                inst.t,
+                surface,
+                spec.diameter_m,
+                spec.symmetry,
+                icp,
+                prior.converged,
+                accept,
             )
             if result is None:
                 return None

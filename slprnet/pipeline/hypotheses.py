@@ -39,6 +39,7 @@ from scipy.spatial import cKDTree
 from slprnet.geometry.rotations import rotation_to_axis, super_fibonacci_rotations
 from slprnet.geometry.symmetry import Symmetry
 from slprnet.pipeline.refine import (
+    METHODS,
     ModelSurface,
     SceneCloud,
     facing_masks,
@@ -580,6 +581,7 @@ def track_pose(
     symmetry: Symmetry,
     config: IcpConfig,
     converged: bool = True,
+    accept: Callable[[DepthSupport], bool] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None:
     """A pose from an earlier frame, ``(R (3, 3), t (3,))``, refined onto this scene (ICP over the stages
     :attr:`IcpConfig.track_distance_factors`) and judged as a search candidate is: by the depth test over
@@ -596,23 +598,28 @@ def track_pose(
         ``(R, t, refinement, support)`` as :func:`refine_search`; when the earlier pose itself scores
         better in the depth test than its refinement, that pose, unmoved, with ``refinement`` the ICP's
         method, no fitness or RMSE, and ``converged`` as given: whether the earlier frame's refinement
-        that left the pose was accepted. None when too few scene points lie near ``centre`` to judge any
-        pose.
+        that left the pose was accepted. That unmoved pose is also what comes back, without any ICP, when
+        ``accept`` says its depth test is good enough (a part that has not moved: ICP would only move it by
+        this frame's noise, at 5-10x the cost of the test). None when too few scene points lie near
+        ``centre`` to judge any pose.
     """
     judged = _judged_crop(scene, np.asarray(centre, dtype=np.float64), diameter_m, config)
     if judged is None:
         return None
     _, rays, tolerance = judged
+    R0, t0 = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+    unmoved = _judge(R0, t0, rays, tolerance, surface, config)
+    kept = (R0, t0, Refinement(METHODS[config.method], None, None, bool(converged)), unmoved)
+    if accept is not None and accept(unmoved):
+        return kept
     stages = replace(_unleashed(config), distance_factors=config.track_distance_factors)
     refined = _refine_and_judge(scene, R, t, rays, tolerance, surface, diameter_m, symmetry, stages)
     # The depth test is the judge, as between a search's candidates: ICP fits every scene point of its
     # crop, neighbours included, and can slide a pose the data confirmed onto one it confirms less (the
     # other 6 of those 15: moved 0.1-5 % of a diameter, to scores 1-100 % lower).
-    R0, t0 = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
-    unmoved = _judge(R0, t0, rays, tolerance, surface, config)
     samples = len(surface.points)
     if unmoved.score(config.violation_weight, samples) > refined[3].score(config.violation_weight, samples):
-        return R0, t0, Refinement(refined[2].method, None, None, bool(converged)), unmoved
+        return kept
     return refined
 
 

@@ -426,6 +426,13 @@ class PostprocessConfig:
         track_keep_ratio: a prior refined onto the new frame is kept, and the instance not searched, when
             it scores at least this fraction of the score the search gave that part; below, the part
             moved, was picked or covered, and it is searched again.
+        track_verify_ratio: a prior whose pose, unmoved, already scores at least this fraction of the
+            score the search gave that part is kept as it is, without ICP (a part that has not moved; ICP
+            would only move it by the new frame's noise, at several times the cost of the depth test); 0
+            refines every prior. Measured (``benchmarks/model/tracking.py``, 12 mixed test bins): 0.95
+            halves a static bin's tracked frame (0.032x its search against 0.060x) at the same AP (0.719
+            against 0.720); in the UR5 demo, where picks move parts, 25 of 30 picks against 24 of 31 and
+            the same perception time (3.52 / 3.48 s, side by side, ``benchmarks/demo/README.md``).
         track_max_frames: a part carried over this many frames in a row is searched again, which bounds
             how long a pose can drift from what a new search would find.
         track_min_score, track_visibility_rise: a part whose search scored below ``track_min_score`` (a
@@ -455,6 +462,7 @@ class PostprocessConfig:
     alternative_skip_fraction: float = 0.0
     track_radius_factor: float = 0.3
     track_keep_ratio: float = 0.9
+    track_verify_ratio: float = 0.95
     track_max_frames: int = 10
     track_min_score: float = 0.5
     track_visibility_rise: float = 0.15
@@ -477,6 +485,8 @@ class PostprocessConfig:
             raise ValueError(f"track_radius_factor must be positive, got {self.track_radius_factor}")
         if not 0.0 < self.track_keep_ratio <= 1.0:
             raise ValueError(f"track_keep_ratio must lie in (0, 1], got {self.track_keep_ratio}")
+        if not 0.0 <= self.track_verify_ratio <= 1.0:
+            raise ValueError(f"track_verify_ratio must lie in [0, 1], got {self.track_verify_ratio}")
         if self.track_max_frames < 0:
             raise ValueError(f"track_max_frames must be >= 0, got {self.track_max_frames}")
         if not 0.0 <= self.track_min_score <= 1.0:

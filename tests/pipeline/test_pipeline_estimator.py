@@ -475,6 +475,29 @@ def test_priors_track_parts_that_stayed_and_search_the_rest(scene, searched: lis
     assert plain.priors == [] and not any(i.tracked for i in plain.instances)
 
 
+def test_priors_the_depth_confirms_unmoved_skip_icp(scene, searched: list[np.ndarray]) -> None:
+    """``track_verify_ratio``: a part whose earlier pose the depth data still confirms is kept exactly as it
+    was, without ICP (no fitness); a prior turned 120 degrees fails the test and its part is searched."""
+    pts = scene[0].points
+    est, _ = make(scene, rotation_off_deg=120.0, track_verify_ratio=0.95)
+    first = est.estimate(pts)
+    searched.clear()
+    again = est.estimate(pts, EstimateOptions(priors=first.priors))
+    assert not searched and len(again.instances) == 3
+    for inst in again.instances:
+        assert inst.tracked and inst.refinement.fitness is None
+        assert any(np.array_equal(inst.R, p.R) and np.array_equal(inst.t, p.t) for p in first.priors)
+    turn = axis_angle_to_matrix(np.array([np.deg2rad(120.0), 0.0, 0.0]))
+    turned = [dataclasses.replace(p, R=turn @ p.R) for p in first.priors]
+    searched.clear()
+    found = est.estimate(pts, EstimateOptions(priors=turned)).instances
+    assert searched and not any(i.tracked for i in found)
+    for inst, dt, dr, cls in match(found, scene[1]):
+        assert inst.class_index == cls and dt < 1e-3 and dr < 1.0, (dt, dr)
+    with pytest.raises(ValueError, match=r"track_verify_ratio must lie in \[0, 1\], got 1.5"):
+        PostprocessConfig(track_verify_ratio=1.5)
+
+
 def test_passes_merge_votes_in_one_network_call(scene) -> None:
     est, runner = make(scene, passes=3)
     result = est.estimate(scene[0].points, EstimateOptions(icp=False))

@@ -342,6 +342,37 @@ def test_track_pose_refines_over_its_own_stages(catalog) -> None:
         IcpConfig(distance_factors=(0.1, -0.05))
 
 
+def test_track_pose_keeps_a_pose_its_accept_test_passes_without_icp(catalog) -> None:
+    """``accept``: a pose whose unmoved depth test passes comes back as it is, unrefined (no fitness), with
+    the support ``accept`` saw; one that fails is refined as without it (1 cm off: towards the truth)."""
+    obj = catalog.get("brick")
+    scene = alone_on_a_floor(obj, R_TRUE, T_TRUE)
+    surface = SurfaceCache(2000).get(obj)
+    t0 = T_TRUE + np.array([0.01, 0.0, 0.0])
+    seen: list = []
+
+    def accept(support) -> bool:
+        seen.append(support)
+        return support.inliers > 0.9 * support.facing
+
+    at_truth = track_pose(
+        scene, R_TRUE, T_TRUE, T_TRUE, surface, obj.diameter_m, obj.symmetry, IcpConfig(), False, accept
+    )
+    assert at_truth is not None
+    R, t, refinement, support = at_truth
+    assert np.array_equal(R, R_TRUE) and np.array_equal(t, T_TRUE)
+    assert refinement.fitness is None and refinement.method == "icp_generalized" and not refinement.converged
+    assert support is seen[-1] and accept(support)
+    off = track_pose(
+        scene, R_TRUE, t0, T_TRUE, surface, obj.diameter_m, obj.symmetry, IcpConfig(), True, accept
+    )
+    assert off is not None and not accept(seen[-1])  # 1 cm off: the test fails, ICP runs
+    R, t, refinement, _ = off
+    assert refinement.fitness is not None and refinement.converged
+    before = pose_distance(R_TRUE, t0, R_TRUE, T_TRUE, obj.Lambda, obj.symmetry)
+    assert pose_distance(R, t, R_TRUE, T_TRUE, obj.Lambda, obj.symmetry) < 0.75 * before
+
+
 def test_track_pose_keeps_an_earlier_pose_its_refinement_would_make_worse(catalog) -> None:
     """Parts at their true pose, a neighbour resting on them: ICP from the truth often slides a little
     onto the neighbour's points, to a pose the depth test confirms less. ``track_pose`` then keeps the

@@ -15,6 +15,7 @@ from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLa
 from service.grpc_api.mailbox import LatestMailbox
 from service.settings import Settings, available_cpus, shipped_model_path
 from slprnet.pipeline.estimator import EstimateOptions, EstimateResult
+from slprnet.pipeline.types import PostprocessConfig
 
 
 def make_engine(model, **kw) -> InferenceEngine:
@@ -200,6 +201,7 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     assert defaults.estimator.config.icp.track_distance_factors == (0.05,)
     assert defaults.estimator.workers.workers == available_cpus()
     assert defaults.tracks.capacity == 64 and defaults.tracks.ttl_s == 300.0
+    assert defaults.estimator.config.track_verify_ratio == PostprocessConfig().track_verify_ratio
     defaults.close()
     monkeypatch.setenv("SLPRNET_POSE_SEARCH_STARTS", "0")
     monkeypatch.setenv("SLPRNET_POSE_PASSES", "1")
@@ -209,9 +211,11 @@ def test_pose_search_settings_reach_the_estimator(monkeypatch, transport_model) 
     monkeypatch.setenv("SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION", "0.8")
     monkeypatch.setenv("SLPRNET_POSE_TRACK_DISTANCE_FACTORS", "[0.2, 0.1, 0.05]")
     monkeypatch.setenv("SLPRNET_REQUEST_TRACKS", "0")
+    monkeypatch.setenv("SLPRNET_POSE_TRACK_VERIFY_RATIO", "0.9")
     monkeypatch.setenv("SLPRNET_REQUEST_TRACK_TTL_S", "5")
     fast = make_engine(transport_model)
     assert fast.tracks.capacity == 0 and fast.tracks.ttl_s == 5.0
+    assert fast.estimator.config.track_verify_ratio == 0.9
     assert fast.estimator.config.icp.search_starts == 0 and fast.estimator.config.passes == 1
     assert fast.estimator.config.alternative_class_prob == 1.0 and fast.estimator.workers.workers == 1
     assert fast.estimator.config.alternative_refine_ratio == 0.0
