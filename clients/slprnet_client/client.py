@@ -17,8 +17,11 @@ Conventions of the results: see :mod:`slprnet_client.results`.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import hashlib
 import math
 import time
+import uuid
 from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
@@ -121,6 +124,15 @@ def _option_dict(options: EstimateOptions) -> dict[str, Any]:
         "track_id": options.track_id,
         "passes": options.passes,
     }
+
+
+def _http_stream_options(options: EstimateOptions, stream_key: str) -> EstimateOptions:
+    """A frame of a stream sent over HTTP, one request per frame: tracked as a gRPC stream's frame is
+    (per stream and frame_id) through a ``track_id`` of its own, unless the stream asked not to track."""
+    if options.track is False:
+        return options
+    camera = hashlib.sha1(options.frame_id.encode("utf-8", "surrogateescape")).hexdigest()[:12]
+    return dataclasses.replace(options, track_id=f"sdk-stream-{stream_key}-{camera}")
 
 
 class _ClientBase:
@@ -356,9 +368,10 @@ class PoseClient(_ClientBase):
             frames: :class:`Frame` objects, ``(frame_id, array)`` pairs or bare arrays (an ``(N, 3)``
                 float array is a cloud, any other 2-D array a depth image).
             intrinsics, depth_scale: for depth frames that do not carry their own.
-            track: gRPC only: each frame starts from the poses of the stream's last answer, so parts
-                that stayed put are refined instead of searched (None: the server's default, on; False
-                for a camera that moves between frames). Over HTTP every frame is searched anew.
+            track: each frame starts from the poses of the stream's last answer for the same
+                ``frame_id``, so parts that stayed put are refined instead of searched (None: on, over
+                gRPC the server's default; False for a camera that moves between frames). Over HTTP the
+                frames of one stream share a ``track_id`` of their own.
             Other arguments: options applied to every frame, as :meth:`estimate`.
 
         Raises:
@@ -396,13 +409,15 @@ class PoseClient(_ClientBase):
             if bad:
                 raise bad[0]
             return
+        stream_key = uuid.uuid4().hex[:16]
         for index, p in enumerate(prepared):
+            opts = _http_stream_options(p.options, stream_key)
             try:
                 if p.cloud is not None:
-                    result = self._t.estimate_cloud(p.cloud[0], p.cloud[1], p.options, None)
+                    result = self._t.estimate_cloud(p.cloud[0], p.cloud[1], opts, None)
                 else:
                     assert p.depth is not None
-                    result = self._t.estimate_depth(*p.depth, p.options, None)
+                    result = self._t.estimate_depth(*p.depth, opts, None)
                 error = None
             except PoseServiceError as exc:
                 if exc.retryable:
@@ -600,13 +615,15 @@ class AsyncPoseClient(_ClientBase):
                 raise bad[0]
             return
         index = 0
+        stream_key = uuid.uuid4().hex[:16]
         async for p in prepared():
+            opts = _http_stream_options(p.options, stream_key)
             try:
                 if p.cloud is not None:
-                    result = await self._t.estimate_cloud(p.cloud[0], p.cloud[1], p.options, None)
+                    result = await self._t.estimate_cloud(p.cloud[0], p.cloud[1], opts, None)
                 else:
                     assert p.depth is not None
-                    result = await self._t.estimate_depth(*p.depth, p.options, None)
+                    result = await self._t.estimate_depth(*p.depth, opts, None)
                 error = None
             except PoseServiceError as exc:
                 if exc.retryable:

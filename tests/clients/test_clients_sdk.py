@@ -283,10 +283,10 @@ def test_stream_yields_every_answered_frame(url, api_key, scene) -> None:
 
 
 @pytest.mark.parametrize("track", [None, False])
-def test_a_grpc_stream_tracks_a_static_camera(url, api_key, scene, track) -> None:
-    """Over gRPC a frame after the first starts from the stream's last poses (the server's default) and
-    its detections say they were tracked, unless the stream asks not to track; over HTTP every frame is
-    searched anew."""
+def test_a_stream_tracks_a_static_camera(url, api_key, scene, track) -> None:
+    """A frame after the first starts from the stream's last poses (over gRPC the server's default, over
+    HTTP through a track_id of the stream's own) and its detections say they were tracked, unless the
+    stream asks not to track."""
     answered: queue.Queue = queue.Queue()
 
     def one_at_a_time():
@@ -302,8 +302,7 @@ def test_a_grpc_stream_tracks_a_static_camera(url, api_key, scene, track) -> Non
     assert len(results) == 2 and all(r.ok for r in results)
     first, second = (r.result.detections for r in results)
     assert first and len(second) == len(first) and not any(d.tracked for d in first)
-    expect = url.startswith("grpc://") and track is None
-    assert all(d.tracked == expect for d in second)
+    assert all(d.tracked == (track is None) for d in second)
     with (
         PoseClient(url, api_key=api_key) as client,
         pytest.raises(ValueError, match="track must be True, False or None, got 'yes'"),
