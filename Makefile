@@ -1,10 +1,11 @@
 # Two entry points for people: `make demo` and `make test`. Each installs what it needs first.
+# `make test-fast` is the edit-run loop: ruff and the tests that start no server and run no simulation.
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system-deps test lint typecheck demo container-test clean
+.PHONY: install system-deps test test-fast lint typecheck demo container-test clean
 
 system-deps:
 	@# open3d-cpu needs libusb at import time; the Debian package is the only system dependency.
@@ -26,8 +27,13 @@ lint: install
 typecheck: install
 	$(VENV)/bin/mypy slprnet service model_export clients/slprnet_client
 
+# The whole suite (CI's command), with the 25 slowest tests listed at the end.
 test: install lint typecheck
-	$(VENV)/bin/python -m pytest -q -ra
+	$(VENV)/bin/python -m pytest -q -ra --durations=25
+
+# The tiers are markers (pyproject.toml, tests/conftest.py): no server, no pybullet, nothing slow.
+test-fast: install lint
+	$(VENV)/bin/python -m pytest -q -ra -m "not server and not sim and not slow" --durations=10
 
 demo: install
 	$(VENV)/bin/slprnet demo

@@ -14,7 +14,8 @@ Pose sources:
 - ``--robot-stack-only``: the simulation's own poses. This measures grasping, planning and execution
   alone (no perception) and is labelled so in every output; it never stands in for the real number.
 
-Output: ``OUT/summary.json`` and ``OUT/summary.md``, one episode directory per seed.
+Output: ``OUT/summary.json`` and ``OUT/summary.md``, one episode directory per seed (``--out``, default
+``benchmarks/out/demo``, ignored by git).
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--picks-per-episode", type=int, default=10)
     parser.add_argument("--parts", default="8-10", help="parts per bin, N or MIN-MAX")
     parser.add_argument("--objects", help="comma-separated classes (default: the model's)")
-    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "demo" / "results")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "demo")
     parser.add_argument(
         "--picker",
         default="{}",
@@ -140,8 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-    from slprnet.demo.episode import DemoConfig, ServicePoses, SimulatedPoses, run_episode
-    from slprnet.demo.picking import PickerConfig
+    from slprnet.demo.episode import DemoConfig, run_episode
+    from slprnet.demo.perception import ServicePoses, SimulatedPoses
+    from slprnet.demo.pick_types import PickerConfig
 
     try:
         changes = json.loads(args.picker)

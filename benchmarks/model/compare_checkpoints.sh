@@ -5,12 +5,13 @@
 #   bash benchmarks/model/compare_checkpoints.sh NAME=CKPT [NAME=CKPT ...]
 #   bash benchmarks/model/compare_checkpoints.sh v0.2=runs/shipped-v2/checkpoints/best.pt v0.3=runs/shipped-v3/checkpoints/last.pt
 #
-# Reports go to benchmarks/model/reports/compare/<NAME>_<variant>/; one summary line per report at the end.
+# Reports go to $OUT/<NAME>_<variant>/ (default benchmarks/out/model/compare, ignored by git); one summary
+# line per report at the end.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SLPRNET=${SLPRNET:-.venv/bin/slprnet}
 LIMIT=${LIMIT:-10}
-OUT=benchmarks/model/reports/compare
+OUT=${OUT:-benchmarks/out/model/compare}
 [[ $# -ge 1 ]] || { echo "usage: $0 NAME=CKPT [NAME=CKPT ...]" >&2; exit 2; }
 for pair in "$@"; do
   [[ "$pair" == *=* && -f "${pair#*=}" ]] || { echo "not NAME=CKPT with an existing file: $pair" >&2; exit 2; }

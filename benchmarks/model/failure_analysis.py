@@ -3,8 +3,8 @@
 For every visible ground-truth instance (occlusion <= 0.5) of the first ``--scenes`` bins of a dataset:
 how far the nearest network detection of its class is (before the pose search; < 0.15, < 0.3, >= 0.3
 diameters) and whether the final pipeline found it (pose within 0.1 diameter, the Siléane criterion).
-Also the final scores of correct and wrong detections (10th / 50th / 90th percentiles). The figures behind
-"What limits v0.2" in benchmarks/model/README.md.
+Also the final scores of correct and wrong detections (10th / 50th / 90th percentiles), which request score
+thresholds act on.
 """
 
 from __future__ import annotations
@@ -37,11 +37,8 @@ def main() -> None:
     scores: dict[str, list[float]] = {"correct": [], "wrong": []}
     for i in range(min(args.scenes, len(ds))):
         sc = ds[i]
-        fx, fy, cx, cy = (float(v) for v in sc.intrinsics)
-        net = est.estimate_depth(
-            sc.depth, fx, fy, cx, cy, sc.depth_scale, EstimateOptions(icp=False)
-        ).instances
-        final = est.estimate_depth(sc.depth, fx, fy, cx, cy, sc.depth_scale).instances
+        net = est.estimate_depth(sc.depth, sc.camera, sc.depth_scale, EstimateOptions(icp=False)).instances
+        final = est.estimate_depth(sc.depth, sc.camera, sc.depth_scale).instances
         for j in range(sc.num_instances):
             if sc.inst_occlusion[j] > MAX_OCCLUSION:
                 continue

@@ -79,10 +79,9 @@ def main() -> None:
     n = min(args.scenes, len(dataset))
     for index in range(n):
         scene = dataset[index]
-        fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
         for name, options in settings.items():
             start = time.perf_counter()
-            result = estimator.estimate_depth(scene.depth, fx, fy, cx, cy, scene.depth_scale, options)
+            result = estimator.estimate_depth(scene.depth, scene.camera, scene.depth_scale, options)
             seconds = time.perf_counter() - start
             parts = [(inst.score, correct(inst, scene, names, objects)) for inst in result.instances]
             runs[name].append((seconds, parts))
@@ -116,6 +115,7 @@ def main() -> None:
             f"median {row['median_seconds']:.2f} s/bin"
         )
     if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(
             json.dumps(
                 {

@@ -23,8 +23,8 @@ The K = 1024 fine-tunes are the control: they get the same extra steps as the ot
 ``runs/ablation/<sampler>_<K>/`` (resumable; a finished run is reused, and so is its evaluation when it is
 newer than the checkpoint), their configs are derived from the checkpoint's own.
 
-Output: ``benchmarks/model/reports/sampling/<sampler>_<K>[_ft]/`` (one ``slprnet eval`` report each) and
-``benchmarks/model/reports/sampling_ablation.{json,md,png}``.
+Output (ignored by git): ``benchmarks/out/model/sampling/<sampler>_<K>[_ft]/`` (one ``slprnet eval`` report
+each) and ``benchmarks/out/model/sampling_ablation.{json,md,png}``.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-REPORTS = REPO / "benchmarks" / "model" / "reports"
+REPORTS = REPO / "benchmarks" / "out" / "model"
 # Paper Table 5 (object_4e, AP) at the sizes run here.
 PAPER = {
     512: {"rs": 0.42, "fps": 0.56, "gs": 0.50, "learned": 0.65},

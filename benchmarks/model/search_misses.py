@@ -14,7 +14,7 @@ nearest detection of its class within half a diameter:
 Every outcome is also counted per class (``per_class``), and for the wrong poses next to a missed
 instance the median centre error and rotation error (symmetry-aware) are reported.
 
-Writes ``--out`` (default ``benchmarks/model/reports/search_misses_<split>_<scenes>.json``).
+Writes ``--out`` (default ``benchmarks/out/model/search_misses_<split>_<scenes>.json``, ignored by git).
 """
 
 from __future__ import annotations
@@ -28,11 +28,11 @@ import numpy as np
 
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.evaluation.runner import MAX_OCCLUSION, THRESHOLD_FACTOR, objects_of_dataset
+from slprnet.geometry.camera import depth_to_points
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.geometry.symmetry import rotation_error_deg
 from slprnet.pipeline.estimator import EstimateOptions
 from slprnet.pipeline.hypotheses import RayIndex, depth_support
-from slprnet.pipeline.preprocess import depth_to_points
 from slprnet.pipeline.refine import SceneCloud
 from slprnet.scenes.shard import load_dataset
 
@@ -69,12 +69,11 @@ def main() -> None:
 
     for i in range(min(args.scenes, len(ds))):
         sc = ds[i]
-        fx, fy, cx, cy = (float(v) for v in sc.intrinsics)
-        found = est.estimate_depth(sc.depth, fx, fy, cx, cy, sc.depth_scale).instances
+        found = est.estimate_depth(sc.depth, sc.camera, sc.depth_scale).instances
         placed = est.estimate_depth(
-            sc.depth, fx, fy, cx, cy, sc.depth_scale, EstimateOptions(icp=False, min_score=0.0)
+            sc.depth, sc.camera, sc.depth_scale, EstimateOptions(icp=False, min_score=0.0)
         ).instances
-        scene = SceneCloud(depth_to_points(sc.depth, fx, fy, cx, cy, sc.depth_scale))
+        scene = SceneCloud(depth_to_points(sc.depth, sc.camera, sc.depth_scale))
         for j in range(sc.num_instances):
             if sc.inst_occlusion[j] > MAX_OCCLUSION:
                 continue
@@ -126,7 +125,8 @@ def main() -> None:
             name: sorted(round(e[1]) for e in errs) for name, errs in sorted(wrong.items())
         },
     }
-    out = args.out or Path(f"benchmarks/model/reports/search_misses_{args.data.name}_{args.scenes}.json")
+    out = args.out or Path(f"benchmarks/out/model/search_misses_{args.data.name}_{args.scenes}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2) + "\n")
     print(json.dumps(report, indent=2))
 

@@ -107,15 +107,11 @@ def main() -> None:
     def estimate(
         scene: Scene, priors: list[PosePrior] | None, **options: Any
     ) -> tuple[EstimateResult, float]:
-        fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
         passes = None if priors is None else args.track_passes
         start = time.perf_counter()
         result = estimator.estimate_depth(
             scene.depth,
-            fx,
-            fy,
-            cx,
-            cy,
+            scene.camera,
             scene.depth_scale,
             EstimateOptions(priors=priors, passes=passes, **options),
         )
@@ -181,6 +177,7 @@ def main() -> None:
             "track_verify_ratio": args.track_verify_ratio,
             "rows": rows,
         }
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(summary, indent=2) + "\n")
 
 

@@ -1,4 +1,4 @@
-"""From per-point network predictions to object instances (DESIGN §7), torch-free.
+"""From per-point network predictions to object instances (``docs/ARCHITECTURE.md``), torch-free.
 
 Conventions: one batch element at a time; ``K`` sampled points with predictions, ``N`` network input points.
 Poses are ``T_camera_object`` (``p_camera = R @ p_object + t``), metres. Class index ``0`` is background.
@@ -30,23 +30,11 @@ Per class, in order:
    a better-scored one (by default across classes too, using the smaller diameter: two parts cannot share a
    centre), then the best ``max_instances`` are kept.
 
-Why mean shift rather than DBSCAN. Measured on hand-made piles (30 instances of a 10 cm part, centres at
-least 0.4 diameters apart, 10-80 votes each, 10% stray votes around each centre and 5% on the segments
-between neighbours; 5 seeds), recall at 0.1 x diameter / false positives / time per cloud:
-
-===================  ====================  ====================  ====================
-vote noise (x diam.)  0.03                  0.06                  0.10
-===================  ====================  ====================  ====================
-mean shift bw 0.25    1.00 / 2 / 80 ms      1.00 / 2 / 126 ms     0.99 / 2 / 248 ms
-DBSCAN eps 0.10       1.00 / 0 / 5 ms       0.99 / 0 / 5 ms       0.78 / 29 / 5 ms
-DBSCAN eps 0.15 ms10  1.00 / 0 / 5 ms       0.97 / 1 / 6 ms       0.74 / 7 / 5 ms
-===================  ====================  ====================  ====================
-
-DBSCAN is 20-50x faster but chains neighbouring instances through stray votes as soon as the votes get
-noisy (a half-trained network, heavy occlusion), and no single ``eps`` works across noise levels; mean
-shift seeks the density modes, is insensitive to the bridges, and its few false positives are split
-clusters that NMS removes. Its cost (~0.1-0.25 s for 1500 votes on one core) is about that of ICP on a
-full bin, so robustness wins.
+Why mean shift rather than DBSCAN: DBSCAN is much faster but chains neighbouring instances through stray
+votes as soon as the votes get noisy (a half-trained network, heavy occlusion), and no single ``eps`` works
+across noise levels; mean shift seeks the density modes, is insensitive to the bridges, and its few false
+positives are split clusters that NMS removes. It costs about what ICP of a full bin does, so robustness
+wins (the measurement on hand-made piles is in ``docs/tuning.md``).
 """
 
 from __future__ import annotations
@@ -150,8 +138,8 @@ def cluster_centres(
     one seed per occupied bandwidth cell, each moved to the mean of the votes within ``bandwidth`` until it
     stops, modes closer than ``bandwidth`` to a better-supported one dropped, every vote labelled with its
     nearest mode. Written here, vectorised over all seeds, because scikit-learn runs one Python loop per
-    seed with input validation at each step: on ~3000 votes of 25 parts, 455 ms against 19 ms for the same
-    labels (``python benchmarks/model/pipeline_speed.py``; tests check the agreement too).
+    seed with input validation at each step, over twenty times slower for the same labels (``python
+    benchmarks/model/pipeline_speed.py`` times both; tests check the agreement).
 
     Args:
         centres: (M, 3) predicted object centres.
@@ -366,6 +354,7 @@ def postprocess(
                 score=mean_vis * len(chosen) / max_support,
                 visibility=mean_vis,
                 support=len(chosen),
+                members=chosen,
             )
         )
     instances.sort(key=lambda inst: -inst.score)

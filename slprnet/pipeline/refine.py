@@ -1,4 +1,4 @@
-"""ICP refinement of instance poses against the visible side of the object model (DESIGN §7).
+"""ICP refinement of instance poses against the visible side of the object model (``docs/ARCHITECTURE.md``).
 
 Conventions: poses are ``T_camera_object`` (``p_camera = R @ p_object + t``), metres; the camera sits at the
 origin of the scene cloud's frame. Model surface samples are in the object frame with outward unit normals.
@@ -13,28 +13,16 @@ against the model mesh, which matters for concave parts such as bowls and mugs).
 it explains enough of the visible model and did not move far (symmetry-aware); otherwise the network pose is
 returned with ``converged=False``. The reported fitness and RMSE always describe the returned pose.
 
-Why the visible side: a depth camera sees one side of a part. Matching the whole model surface lets back
-side model points pair with visible scene points and drags the pose away (ENVIRONMENT.md measured ~7 mm with
-a single stage). Why generalized ICP by default (plane-to-plane, Open3D ``registration_generalized_icp``)
-rather than point-to-plane: point-to-plane solves a 6x6 system that is singular when the matched normals
-do not span every direction — a brick face on the floor, a gear seen face-on — and Open3D does not damp it,
-so the step explodes (from the *true* pose, half the catalog objects were thrown metres away); generalized
-ICP keeps a weak point-to-point term in the tangent directions. Measured here on every catalog object
-(10 objects x 6 random poses, each alone 1 mm above a floor, noise-free 320x240 camera with fx = 260 px at
-0.6 m, start 1 cm / 5° off, 3 stages):
-
-======================  ==============  ================  ============  ============  ===============
-model side              method          <1 mm and <1°     median dt     median dr     ms / instance
-======================  ==============  ================  ============  ============  ===============
-visible (default)       generalized     0.92              0.08 mm       0.15°         27-43
-whole surface           generalized     0.55              0.22 mm       0.36°         —
-visible                 point-to-plane  0.75              0.22 mm       0.32°         15-20
-whole surface           point-to-plane  0.40              0.73 mm       0.87°         —
-======================  ==============  ================  ============  ============  ===============
-
-(point-to-plane here already has a Tukey kernel and redoes an exploding stage point-to-point: plain
-Open3D point-to-plane reached 0.52.) The remaining failures of the default are data-limited: the 8 mm pin's
-position along its axis, the mug's turn about its near-axis with the handle hidden, a candlestick at 1.2 mm.
+Why the visible side: a depth camera sees one side of a part. Matching the whole model surface lets back side
+model points pair with visible scene points and drags the pose away by millimetres. Why generalized ICP by
+default (plane-to-plane, Open3D ``registration_generalized_icp``) rather than point-to-plane: point-to-plane
+solves a 6x6 system that is singular when the matched normals do not span every direction — a brick face on
+the floor, a gear seen face-on — and Open3D does not damp it, so the step explodes (from the *true* pose, half
+the catalog objects were thrown metres away); generalized ICP keeps a weak point-to-point term in the tangent
+directions. On every catalog object, alone above a floor and started 1 cm / 5° off, the visible side with
+generalized ICP reaches sub-millimetre, sub-degree poses most often of the four combinations of model side and
+method (``docs/tuning.md``); its remaining failures are data-limited: the 8 mm pin's position along its axis,
+the mug's turn about its near-axis with the handle hidden.
 """
 
 from __future__ import annotations

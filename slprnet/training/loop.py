@@ -219,7 +219,8 @@ def train(
             sampler (resized when its ``K`` differs). A pose network trains ~17x faster per step behind
             random sampling than behind the learned one (whose encoder and matching see all ``N`` input
             points), so a long run behind random sampling can be joined to an already trained learned
-            sampler and fine-tuned end to end (``configs/shipped-v3*.json``).
+            sampler and fine-tuned end to end (the pose and join stages of
+            ``benchmarks/model/ship_model.sh``).
 
     Raises:
         FileExistsError: ``run_dir`` already holds a run and ``resume`` is false.

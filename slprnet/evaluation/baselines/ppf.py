@@ -2,8 +2,8 @@
 
 Conventions: metres in and out; camera frame OpenCV optical, camera at the origin; poses ``T_camera_object``
 of the catalog mesh frame (``p_camera = R @ p_object + t``). Inside, OpenCV works in **millimetres**: its
-hash tables quantise distances, and ENVIRONMENT.md measured AP 0.97 on easy bins in millimetres against 0.77
-with OpenCV's own pipeline in metres. Lengths below are factors of the object diameter ``d``.
+hash tables quantise distances, and in metres its poses on easy bins are much worse. Lengths below are
+factors of the object diameter ``d``.
 
 Per scene: back-project the depth image, remove the bin (as for FPFH,
 :func:`slprnet.evaluation.baselines.common.remove_bin`), then per requested class:
@@ -28,7 +28,7 @@ Per scene: back-project the depth image, remove the bin (as for FPFH,
    explain the points of a better one are dropped (near-copies ICP left apart, another class on the
    same part).
 
-OpenCV's own ICP is not used: with its 6 pyramid levels it drags good poses onto neighbours (ENVIRONMENT.md).
+OpenCV's own ICP is not used: with its 6 pyramid levels it drags good poses onto neighbours.
 Matching is single-threaded and costs seconds per class on a thinned bin; each scene is capped at
 ``time_budget_s`` (checked between OpenCV calls and ICP runs; the detector's ``stats`` count capped scenes).
 Measured on two hard test scenes with all five classes searched: 25-42 s per scene on one core (the first
