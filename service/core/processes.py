@@ -6,7 +6,7 @@ post-processing, the clustering and a pick request's search of one part run most
 threads of one process cannot fill the gaps with a second request: Python holds one interpreter lock, and
 Open3D runs each registration on every core whatever thread calls it. N processes, each pinned to 1/N of
 the CPUs, estimate N requests at once instead; each request then has only its share of the cores, so one
-client alone waits longer than with one process (``benchmarks/service/README.md`` has both measured).
+client alone waits longer than with one process (``benchmarks/RESULTS.md`` has both measured).
 
 How: the front ends, admission, metrics and readiness stay in the server process (:mod:`service.core.
 engine`); only the estimate itself (the :class:`~slprnet.pipeline.estimator.PoseEstimator` call) is sent to
@@ -37,10 +37,12 @@ from threading import BrokenBarrierError
 from typing import TYPE_CHECKING, Any
 
 # Only what a spawned worker can import before it has pinned itself: the heavy libraries (numpy's BLAS,
-# Open3D, onnxruntime) start thread pools when they load, so they are imported after the pinning.
+# Open3D, onnxruntime) start thread pools when they load, so they are imported after the pinning, with the
+# estimator's builder (:mod:`service.core.model`; this module never imports the engine, which imports it).
 if TYPE_CHECKING:
     import numpy as np
 
+    from slprnet.geometry.camera import CameraIntrinsics
     from slprnet.pipeline.estimator import EstimateOptions, EstimateResult, PoseEstimator
 
 __all__ = ["EstimatorProcesses", "cpu_shares"]
@@ -106,7 +108,7 @@ def _start_worker(fields: dict[str, Any], shares: Any, barrier: Any, server_pid:
     _pin(cpus)
     # OpenMP (Open3D's ICP) sizes its pool from this when it first runs, after the pinning.
     os.environ["OMP_NUM_THREADS"] = str(min(int(os.environ.get("OMP_NUM_THREADS", len(cpus))), len(cpus)))
-    from service.core.engine import build_estimator
+    from service.core.model import build_estimator
     from service.settings import Settings
 
     # One estimator of the pool (processes=1 is what it is), with no more threads than its CPUs even where
@@ -144,7 +146,7 @@ def _estimator() -> PoseEstimator:
 def _start(warm: bool) -> tuple[int, list[int], float | None]:
     """Warm this worker's estimator up (when ``warm``), then wait for the others: each worker takes
     exactly one of the pool's start tasks. Returns ``(pid, cpus, warm-up milliseconds or None)``."""
-    from service.core.engine import warm_up_estimator
+    from service.core.model import warm_up_estimator
 
     try:
         ms = warm_up_estimator(_estimator(), _MODEL_PATH) if warm else None
@@ -160,12 +162,9 @@ def _estimate_cloud(points: np.ndarray, options: EstimateOptions) -> EstimateRes
 
 
 def _estimate_depth(
-    depth: np.ndarray,
-    k: tuple[float, float, float, float],
-    depth_scale: float,
-    options: EstimateOptions,
+    depth: np.ndarray, intrinsics: CameraIntrinsics, depth_scale: float, options: EstimateOptions
 ) -> EstimateResult:
-    return _estimator().estimate_depth(depth, *k, depth_scale, options)
+    return _estimator().estimate_depth(depth, intrinsics, depth_scale, options)
 
 
 class EstimatorProcesses:
@@ -211,7 +210,7 @@ class EstimatorProcesses:
         Raises:
             ModelUnavailable: a worker failed to start or to warm up (the first failure's reason).
         """
-        from service.core.engine import ModelUnavailable
+        from service.core.model import ModelUnavailable
 
         futures = [self._pool.submit(_start, warm) for _ in range(self.processes)]
         concurrent.futures.wait(futures)
@@ -258,12 +257,12 @@ class EstimatorProcesses:
     def estimate_depth(
         self,
         depth: np.ndarray,
-        k: tuple[float, float, float, float],
+        intrinsics: CameraIntrinsics,
         depth_scale: float,
         options: EstimateOptions,
     ) -> EstimateResult:
-        """``PoseEstimator.estimate_depth`` in the next free worker (``k`` = fx, fy, cx, cy)."""
-        return self._call(_estimate_depth, depth, k, depth_scale, options)
+        """``PoseEstimator.estimate_depth`` in the next free worker."""
+        return self._call(_estimate_depth, depth, intrinsics, depth_scale, options)
 
     def close(self) -> None:
         """Stop the workers once the estimates they run have finished (at once, when one has died).

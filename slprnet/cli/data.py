@@ -120,7 +120,7 @@ def _floats(text: str, n: int, what: str) -> list[float]:
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, Any]:
-    from slprnet.scenes.camera import CameraIntrinsics
+    from slprnet.geometry.camera import CameraIntrinsics
     from slprnet.scenes.container import BinSpec
     from slprnet.scenes.noise import NoiseConfig
 
@@ -147,7 +147,7 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
         if not (w.is_integer() and h.is_integer()):
             raise CliError(f"--intrinsics width and height must be whole pixels, got {w} and {h}")
         try:
-            over["intrinsics"] = CameraIntrinsics(int(w), int(h), fx, fy, cx, cy)
+            over["intrinsics"] = CameraIntrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=int(w), height=int(h))
         except ValueError as exc:
             raise CliError(f"--intrinsics: {exc}") from None
     if args.depth_scale is not None:

@@ -91,7 +91,8 @@ HEADER = "pick  target       score  err_mm err_deg  plan_s  result"
 def _run(args: argparse.Namespace, url: str) -> dict[str, Any]:
     from slprnet_client import PoseClient, PoseServiceError
 
-    from slprnet.demo.episode import DemoConfig, ServicePoses, run_episode
+    from slprnet.demo.episode import DemoConfig, run_episode
+    from slprnet.demo.perception import ServicePoses
 
     objects = None if not args.objects else tuple(o.strip() for o in args.objects.split(",") if o.strip())
     try:

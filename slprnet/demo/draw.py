@@ -1,7 +1,7 @@
 """Pictures of the demo: the camera view with the estimated poses drawn, and a strip of an episode.
 
 Conventions: images are ``(H, W, 3)`` uint8 RGB; poses are ``T_camera_object`` in the camera's OpenCV
-optical frame; points are projected with the pinhole model of :mod:`slprnet.scenes.camera`. Drawing uses
+optical frame; points are projected with the pinhole model of :mod:`slprnet.geometry.camera`. Drawing uses
 Pillow (a core dependency); the depth colour map is a hand-written 5-stop ramp because Pillow has none
 and matplotlib is not a dependency of the demo.
 """
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.scenes.camera import CameraIntrinsics, project
+from slprnet.geometry.camera import CameraIntrinsics, project
 
 __all__ = ["camera_view", "colorize_depth", "save_gif", "save_png", "strip"]
 

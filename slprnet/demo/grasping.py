@@ -2,7 +2,7 @@
 
 Conventions: metres; poses are 4x4 ``T_world_frame``; the gripper's ``tcp`` frame has z along the
 approach (towards the part) and x along the closing direction of the fingers, origin between the pads
-(:mod:`slprnet.demo.robot`). A catalog :class:`~slprnet.objects.catalog.GraspHint` gives, in the object
+(:mod:`slprnet.demo.robot_model`). A catalog :class:`~slprnet.objects.catalog.GraspHint` gives, in the object
 frame, a grasp centre, an approach and a closing direction and the part's width between the pads.
 
 Symmetry: for a part with symmetry group ``G`` the poses ``T`` and ``T @ g`` look the same, so an

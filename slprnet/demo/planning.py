@@ -1,9 +1,10 @@
 """Collision-free joint-space motion for the arm: OMPL RRTConnect with a pybullet validity checker.
 
-Conventions: joint vectors are ``(6,)`` radians in :data:`slprnet.demo.robot.ARM_JOINTS` order; paths are
-``(K, 6)`` arrays from start to goal. Validity is :meth:`Kinematics.in_collision` in the kinematics-only
-client (arm and gripper against the cell, the known parts and themselves), with an optional held part
-that moves with the tool. Straight tool motions (approach, lift) are IK chains checked the same way.
+Conventions: joint vectors are ``(6,)`` radians in :data:`slprnet.demo.robot_model.ARM_JOINTS` order;
+paths are ``(K, 6)`` arrays from start to goal. Validity is :meth:`Kinematics.in_collision` in the
+kinematics-only client (arm and gripper against the cell, the known parts and themselves), with an
+optional held part that moves with the tool. Straight tool motions (approach, lift) are IK chains
+checked the same way.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.demo.robot import ARM_LOWER, ARM_UPPER, Kinematics
+from slprnet.demo.kinematics import Kinematics
+from slprnet.demo.robot_model import ARM_LOWER, ARM_UPPER
 
 __all__ = ["PlanResult", "plan_joint_path", "straight_line_path"]
 

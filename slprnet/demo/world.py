@@ -21,9 +21,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.demo.robot import Kinematics, Robot, RobotModel, matrix_to_pose, pose_to_matrix
+from slprnet.demo.kinematics import Kinematics
+from slprnet.demo.robot import Robot
+from slprnet.demo.robot_model import RobotModel, matrix_to_pose, pose_to_matrix
+from slprnet.geometry.camera import CameraIntrinsics, backproject, depth_to_metres
 from slprnet.geometry.transforms import invert_transform
-from slprnet.scenes.camera import CameraIntrinsics, backproject
 from slprnet.scenes.container import BinSpec
 from slprnet.scenes.generator import MAX_DEPTH_UNITS, GeneratorConfig
 from slprnet.scenes.noise import apply_depth_noise
@@ -106,7 +108,7 @@ class Capture:
 
     def points_camera(self) -> FloatArray:
         """``(P, 3)`` back-projected valid pixels, camera frame."""
-        points, _ = backproject(self.depth.astype(np.float64) * self.depth_scale, self.intrinsics)
+        points, _ = backproject(depth_to_metres(self.depth, self.depth_scale), self.intrinsics)
         return points
 
     def points_world(self) -> FloatArray:

@@ -9,6 +9,8 @@ Submodules, each stating its conventions once in its docstring:
 - :mod:`~slprnet.geometry.pose_distance`: the Brégier et al. (2018) pose distance;
 - :mod:`~slprnet.geometry.inertia`: surface inertial frame (centroid, principal axes, ``Lambda``) and the
   smallest bounding sphere / diameter.
+- :mod:`~slprnet.geometry.camera`: the pinhole depth camera (OpenCV optical frame, metres, depth = z):
+  intrinsics, depth scaling, back-projection, projection.
 """
 
 from slprnet.geometry.inertia import InertialFrame, bounding_sphere, diameter, surface_inertia

@@ -2,9 +2,7 @@
 
 Conventions: points are ``(N, 3)`` in the camera frame (OpenCV optical: x right, y down, z forward), metres.
 A region of interest (ROI) is an axis-aligned box ``(2, 3)`` — row 0 the minimum corner, row 1 the maximum —
-in that same frame. Depth images follow the pinhole model with pixel ``(u, v)`` = (column, row) and the
-centre of pixel ``(0, 0)`` at image coordinates ``(0, 0)`` (OpenCV): a pixel with depth ``z`` maps to
-``x = (u - cx) z / fx``, ``y = (v - cy) z / fy``.
+in that same frame. Depth images are back-projected by the one camera model, :mod:`slprnet.geometry.camera`.
 
 The network consumes exactly ``N`` points; :func:`preprocess_points` produces that resampled cloud and keeps
 the full-resolution cleaned cloud beside it because ICP refinement wants every measured point.
@@ -18,6 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from slprnet.geometry import camera
+from slprnet.geometry.camera import CameraIntrinsics
 
 # Fewer points than this cannot hold a single object instance worth estimating.
 DEFAULT_MIN_POINTS = 32
@@ -216,25 +217,6 @@ def preprocess_points(
     )
 
 
-def _check_positive(name: str, value: float) -> None:
-    if not (np.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a positive finite number, got {value}")
-
-
-def validate_intrinsics(fx: float, fy: float, cx: float, cy: float, width: int, height: int) -> None:
-    """Check pinhole intrinsics against an image of ``width`` x ``height`` pixels.
-
-    Raises:
-        ValueError: non-positive or non-finite focal length, or a principal point outside the image
-            (``0 <= cx <= width - 1``, ``0 <= cy <= height - 1``).
-    """
-    _check_positive("fx", fx)
-    _check_positive("fy", fy)
-    for name, value, size, dim in (("cx", cx, width, "width"), ("cy", cy, height, "height")):
-        if not np.isfinite(value) or value < 0 or value > size - 1:
-            raise ValueError(f"{name}={value} lies outside the image ({dim} {size}: expected 0..{size - 1})")
-
-
 def depth_to_points(
     depth: np.ndarray,
     fx: float,
@@ -244,38 +226,13 @@ def depth_to_points(
     depth_scale: float,
     stride: int = 1,
 ) -> np.ndarray:
-    """Back-project a depth image to a camera-frame point cloud.
-
-    Pixels with depth 0 (no measurement), negative, NaN or Inf are skipped.
-
-    Args:
-        depth: (H, W) unsigned-integer (e.g. uint16 in ``depth_scale`` units) or floating array.
-        fx, fy: focal lengths in pixels (> 0).
-        cx, cy: principal point in pixels, inside the image.
-        depth_scale: metres per depth unit (e.g. 0.001 for millimetres; 1.0 for a float image in metres).
-        stride: keep every ``stride``-th row and column (>= 1), for a cheaper, coarser cloud.
-
-    Returns:
-        (M, 3) float64 points in metres, row-major pixel order (v then u).
+    """:func:`slprnet.geometry.camera.depth_to_points` with the intrinsics as four numbers, the image
+    giving the size (for scripts and tests; the estimator takes a
+    :class:`~slprnet.geometry.camera.CameraIntrinsics`).
 
     Raises:
-        ValueError: bad depth shape/dtype, intrinsics, depth_scale or stride.
+        ValueError: bad depth shape/dtype, intrinsics (a principal point outside the image included),
+            depth_scale or stride.
     """
-    if not isinstance(depth, np.ndarray):
-        raise ValueError(f"depth must be a numpy array, got {type(depth).__name__}")
-    if depth.ndim != 2:
-        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
-    if not (np.issubdtype(depth.dtype, np.unsignedinteger) or np.issubdtype(depth.dtype, np.floating)):
-        raise ValueError(f"depth must be an unsigned-integer (e.g. uint16) or float image, got {depth.dtype}")
-    height, width = depth.shape
-    if height == 0 or width == 0:
-        raise ValueError(f"depth image is empty: shape {depth.shape}")
-    validate_intrinsics(fx, fy, cx, cy, width, height)
-    _check_positive("depth_scale", depth_scale)
-    if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or stride < 1:
-        raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
-    v, u = np.mgrid[0:height:stride, 0:width:stride]
-    z = depth[::stride, ::stride].astype(np.float64) * depth_scale
-    valid = np.isfinite(z) & (z > 0)
-    z, u, v = z[valid], u[valid], v[valid]
-    return np.stack([(u - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
+    intrinsics = CameraIntrinsics.for_image(depth, fx, fy, cx, cy)
+    return camera.depth_to_points(depth, intrinsics, depth_scale, stride=stride)

@@ -7,7 +7,8 @@ background (bin floor and walls), ``1..C`` = the dataset's objects in order; ins
 
 Modules (import them directly; this package imports nothing heavy):
 
-- :mod:`~slprnet.scenes.camera` — intrinsics (Kinect-v2-like default), look-down pose, back-projection
+- :mod:`~slprnet.scenes.camera` — the Kinect-v2-like default camera and its look-down pose (the camera
+  model itself is :mod:`slprnet.geometry.camera`)
 - :mod:`~slprnet.scenes.container` — the bin as five boxes
 - :mod:`~slprnet.scenes.scene_object` — mesh + collision hull + size + symmetry of one part
 - :mod:`~slprnet.scenes.physics` — pybullet drop until rest, escape / explosion handling

@@ -37,8 +37,9 @@ import numpy as np
 import numpy.typing as npt
 
 from slprnet import __version__
+from slprnet.geometry.camera import CameraIntrinsics, depth_to_metres
 from slprnet.geometry.transforms import invert_transform
-from slprnet.scenes.camera import KINECT_V2_DEPTH, CameraIntrinsics, look_down_pose
+from slprnet.scenes.camera import KINECT_V2_DEPTH, look_down_pose
 from slprnet.scenes.container import BinSpec
 from slprnet.scenes.labels import label_cloud
 from slprnet.scenes.noise import NoiseConfig, apply_depth_noise
@@ -269,7 +270,7 @@ class SceneGenerator:
         depth_u16 = np.where((units > 0) & (units <= MAX_DEPTH_UNITS), units, 0).astype(np.uint16)
         inst_class = (drop.object_index + 1).astype(np.int16)
         cloud = label_cloud(
-            depth_u16.astype(np.float64) * cfg.depth_scale,
+            depth_to_metres(depth_u16, cfg.depth_scale),
             frame.instance,
             inst_class,
             cfg.intrinsics,

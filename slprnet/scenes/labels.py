@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.scenes.camera import CameraIntrinsics, backproject
+from slprnet.geometry.camera import CameraIntrinsics, backproject
 
 __all__ = ["LabelledCloud", "label_cloud", "visibility_from_instances"]
 

@@ -1,6 +1,6 @@
 """Depth and instance rendering by ray casting (Open3D ``RaycastingScene``, Embree underneath).
 
-Conventions: metres; the camera of :mod:`slprnet.scenes.camera` (OpenCV optical frame, depth = z). The
+Conventions: metres; the camera of :mod:`slprnet.geometry.camera` (OpenCV optical frame, depth = z). The
 scene is built in the camera frame, so rays start at the origin with directions of unit z and the hit
 parameter ``t`` *is* the depth. Label images use ``-1`` for the bin (floor and walls) and for pixels that
 hit nothing; the depth image tells them apart (``0`` = no hit).
@@ -20,8 +20,8 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
+from slprnet.geometry.camera import CameraIntrinsics, pixel_directions, project
 from slprnet.geometry.transforms import invert_transform, transform_points
-from slprnet.scenes.camera import CameraIntrinsics, pixel_directions, project
 from slprnet.scenes.container import BinSpec
 
 __all__ = ["DepthRenderer", "RenderResult"]

@@ -75,7 +75,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.scenes.camera import CameraIntrinsics
+from slprnet.geometry.camera import CameraIntrinsics, depth_to_metres
 
 __all__ = [
     "FORMAT",
@@ -385,7 +385,7 @@ class Scene:
 
     def depth_m(self) -> npt.NDArray[np.float32]:
         """``(H, W)`` float32 depth in metres, ``0`` = no data."""
-        return (self.depth.astype(np.float64) * self.depth_scale).astype(np.float32)
+        return depth_to_metres(self.depth, self.depth_scale).astype(np.float32)
 
     def T_camera_object(self) -> npt.NDArray[np.float64]:
         """``(M, 4, 4)`` instance poses."""

@@ -46,10 +46,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from slprnet.geometry.camera import CameraIntrinsics, backproject
 from slprnet.geometry.rotations import matrix_to_quaternion, quaternion_to_matrix
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
 from slprnet.geometry.transforms import invert_transform
-from slprnet.scenes.camera import CameraIntrinsics, backproject
 from slprnet.scenes.labels import visibility_from_instances
 from slprnet.scenes.shard import Dataset, Scene, ShardError, write_json_atomic
 

@@ -31,7 +31,8 @@ def test_short_episode_with_the_trained_model(tmp_path: Path) -> None:
         )
     from slprnet_client import PoseClient
 
-    from slprnet.demo.episode import MODE_SERVICE, DemoConfig, ServicePoses, run_episode
+    from slprnet.demo.episode import DemoConfig, run_episode
+    from slprnet.demo.perception import MODE_SERVICE, ServicePoses
 
     server = start_server(SHIPPED_MODEL, tmp_path / "serve.log", timeout=180)
     try:

@@ -10,9 +10,10 @@ pytest.importorskip("pybullet")
 pytest.importorskip("ompl")
 pytest.importorskip("airo_models")
 
-from slprnet.demo.picking import REST_Q
+from slprnet.demo.kinematics import Kinematics
+from slprnet.demo.pick_types import REST_Q
 from slprnet.demo.planning import plan_joint_path, straight_line_path
-from slprnet.demo.robot import Kinematics, RobotModel
+from slprnet.demo.robot_model import RobotModel
 from slprnet.scenes.container import BinSpec
 
 

@@ -16,8 +16,9 @@ pytest.importorskip("pybullet")
 pytest.importorskip("ompl")
 pytest.importorskip("airo_models")
 
-from slprnet.demo.episode import MODE_SIMULATED, DemoConfig, SimulatedPoses, rotation_error_deg, run_episode
+from slprnet.demo.episode import DemoConfig, rotation_error_deg, run_episode
 from slprnet.demo.grasping import grasp_candidates, symmetry_rotations
+from slprnet.demo.perception import MODE_SIMULATED, SimulatedPoses
 from slprnet.geometry.rotations import random_rotations
 from slprnet.geometry.symmetry import parse_symmetry
 from slprnet.objects.catalog import load_catalog

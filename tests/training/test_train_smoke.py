@@ -116,8 +116,7 @@ def test_smoke_recipe_trains_on_generated_scenes(tmp_path: Path, restore_threads
     ds = load_dataset(data)
     found = to_find = 0
     for scene in (ds[0], ds[1]):
-        fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
-        result = estimator.estimate_depth(scene.depth, fx, fy, cx, cy, scene.depth_scale, EstimateOptions())
+        result = estimator.estimate_depth(scene.depth, scene.camera, scene.depth_scale, EstimateOptions())
         for class_index, name in enumerate(model_info.class_names, start=1):
             obj = catalog.get(name)
             sel = scene.inst_class == class_index

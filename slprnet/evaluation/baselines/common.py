@@ -36,9 +36,9 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from slprnet.evaluation.runner import Detection
+from slprnet.geometry.camera import depth_to_points
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.objects.catalog import Catalog, ObjectSpec, load_catalog
-from slprnet.pipeline.preprocess import depth_to_points
 from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, refine_pose
 from slprnet.pipeline.types import IcpConfig
 from slprnet.scenes.shard import Scene
@@ -119,8 +119,7 @@ class Plane:
 def scene_points(scene: Scene) -> np.ndarray:
     """(M, 3) float64 camera-frame points of every valid pixel of the scene's stored depth image, by the
     pipeline's own back-projection (the same cloud the service builds from a camera frame)."""
-    fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
-    return depth_to_points(scene.depth, fx, fy, cx, cy, float(scene.depth_scale))
+    return depth_to_points(scene.depth, scene.camera, float(scene.depth_scale))
 
 
 def point_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:

@@ -4,7 +4,7 @@ Conventions: metres; camera frame OpenCV optical, camera at the origin; poses ``
 catalog mesh frame (``p_camera = R @ p_object + t``). Every length below is a factor of the diameter of the
 object searched for, so a 6 cm gear and a 14 cm mug get the same treatment.
 
-Per scene: back-project the depth image (:func:`slprnet.pipeline.preprocess.depth_to_points`), remove the
+Per scene: back-project the depth image (:func:`slprnet.geometry.camera.depth_to_points`), remove the
 bin (:func:`slprnet.evaluation.baselines.common.remove_bin`: RANSAC planes, no knowledge of the bin); then
 per requested class:
 
@@ -30,8 +30,8 @@ Of two detections of a class within the protocol's pose distance (0.1 d), only t
 other would be a false positive). Last, detections (of any class) that mostly explain the same scene points
 as a better one are dropped (:func:`slprnet.evaluation.baselines.common.suppress_overlaps`).
 
-Parameters after ENVIRONMENT.md ("Peer baselines"), where this recipe reached AP 0.975 at 3.1 s/scene on
-easy bins (5 mm voxel, 25 mm feature radius for 10 cm parts, 100k iterations, mutual filter). Feature
+Parameters of the usual FPFH + RANSAC recipe, which does well on easy bins (5 mm voxel, 25 mm feature
+radius for 10 cm parts, 100k iterations, mutual filter). Feature
 radii and voxel were compared on isolated crops of the *train* split (no clear winner: the defaults stay);
 restarts and the stopping rule were chosen while looking at the first five scenes of the hard *test*
 split (``data/test_single`` 0-4), so numbers on those scenes are slightly optimistic for this method.
