@@ -1,40 +1,47 @@
-"""What both transports share: request options, input checks and encodings, the retry policy.
+"""What both transports share: input checks and encodings, the encoded request, the retry loop.
 
 Inputs are checked here, before anything is sent, so that a wrong shape fails with a ``ValueError``
 naming it rather than as a server's 422 after a round trip. Clouds travel as packed little-endian
 float32 ``x, y, z`` (12 bytes a point), depth images as ``.npy`` (uint16 or float, loaded by the server
-without pickle), as the API asks.
+without pickle) or, given as a 16-bit PNG file's bytes, as that PNG, as the API asks. Request options:
+:mod:`slprnet_client.options`.
 """
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import io
 import math
 import random
-import re
-from collections.abc import Mapping, Sequence
-from typing import Any
+from collections.abc import Awaitable, Callable, Mapping
+from typing import Any, TypeVar
 from urllib.parse import urlsplit
 
 import numpy as np
 
+from slprnet_client.errors import PoseServiceError
+from slprnet_client.options import EstimateOptions
+from slprnet_client.results import Frame
+
 __all__ = [
+    "ClientConfig",
     "Endpoint",
-    "EstimateOptions",
     "Intrinsics",
+    "Prepared",
     "RetryPolicy",
     "encode_cloud",
     "encode_depth",
     "parse_endpoint",
+    "prepare_cloud",
+    "prepare_depth",
+    "prepare_frame",
+    "retrying",
 ]
 
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-# The server's track ids (service.core.tracks.TRACK_ID_PATTERN), checked before sending; the SDK installs
-# without the service, so the pattern is restated here.
-_TRACK_ID = re.compile(r"^[A-Za-z0-9._:/@-]{1,128}$")
-# The server's most network passes per request (slprnet.pipeline.types.MAX_PASSES), restated likewise.
-MAX_PASSES = 16
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+T = TypeVar("T")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,136 +90,6 @@ def parse_endpoint(url: str) -> Endpoint:
     except ValueError:
         raise ValueError(f"server URL {url!r} has an invalid port") from None
     return Endpoint(transport, secure, parts.hostname, int(port))
-
-
-@dataclasses.dataclass(frozen=True)
-class EstimateOptions:
-    """Per-request options, validated for form (the server checks them against its model).
-
-    Attributes:
-        frame_id: echoed in the result (ROS ``header.frame_id``).
-        roi: ``(6,)`` ``xmin, ymin, zmin, xmax, ymax, zmax`` in the camera frame, metres; points outside
-            are ignored.
-        classes: report only these class names.
-        max_instances: at most this many detections, best score first.
-        min_score: drop detections scoring below this (0..1).
-        max_depth: ignore points farther than this z, metres.
-        icp: refine poses with ICP (None: the server's default, on).
-        stop_early: search the parts in the network's order (least buried first) and stop once
-            ``max_instances`` of them score at least ``min_score``: the next parts to pick in a fraction of
-            the time of a whole frame, not necessarily the frame's best. Needs ``max_instances``.
-        track: gRPC streams only: start each frame from the poses of the stream's last answer and search
-            only the parts that moved or appeared (None: the server's default, on). Off for a camera that
-            moves between frames.
-        track_id: single requests only (HTTP, gRPC ``EstimatePoses``): a name for a camera that stays put
-            between requests; each request starts from the poses of the server's newest answer to a request
-            with the same ``track_id`` and searches only the parts that moved or appeared (1 to 128
-            letters, digits and ``. _ : / @ -``; None: no tracking).
-        passes: network passes, 1 to 16 (None: the server's, 3): 1 halves a tracked pick request's time
-            but finds fewer parts of a whole frame.
-    """
-
-    frame_id: str = "camera"
-    roi: tuple[float, ...] | None = None
-    classes: tuple[str, ...] | None = None
-    max_instances: int | None = None
-    min_score: float | None = None
-    max_depth: float | None = None
-    icp: bool | None = None
-    stop_early: bool = False
-    track: bool | None = None
-    track_id: str | None = None
-    passes: int | None = None
-
-    @classmethod
-    def build(
-        cls,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track: bool | None = None,
-        track_id: str | None = None,
-        passes: int | None = None,
-    ) -> EstimateOptions:
-        """Check and normalise options.
-
-        Raises:
-            ValueError: a malformed option (the message names it).
-        """
-        box = None
-        if roi is not None:
-            values = np.asarray(roi, dtype=np.float64).reshape(-1)
-            if values.shape != (6,) or not np.all(np.isfinite(values)):
-                raise ValueError(
-                    "roi must be 6 finite numbers xmin, ymin, zmin, xmax, ymax, zmax (or"
-                    f" ((xmin, ymin, zmin), (xmax, ymax, zmax))), got shape {np.shape(roi)}"
-                )
-            box = tuple(float(v) for v in values)
-        names = None
-        if classes is not None:
-            names = (classes,) if isinstance(classes, str) else tuple(str(c) for c in classes)
-            if not names or any(not n for n in names):
-                raise ValueError(f"classes must be non-empty class names, got {classes!r}")
-        if max_instances is not None and (int(max_instances) != max_instances or max_instances < 1):
-            raise ValueError(f"max_instances must be a positive integer, got {max_instances!r}")
-        for name, value in (("min_score", min_score), ("max_depth", max_depth)):
-            if value is not None and not math.isfinite(float(value)):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-        if not isinstance(stop_early, bool):
-            raise ValueError(f"stop_early must be True or False, got {stop_early!r}")
-        if stop_early and max_instances is None:
-            raise ValueError("stop_early needs max_instances: the count of parts to stop at")
-        if track is not None and not isinstance(track, bool):
-            raise ValueError(f"track must be True, False or None, got {track!r}")
-        if passes is not None and (
-            isinstance(passes, bool) or not isinstance(passes, int) or not 1 <= passes <= MAX_PASSES
-        ):
-            raise ValueError(f"passes must be a whole number from 1 to {MAX_PASSES}, got {passes!r}")
-        if track_id is not None and not (isinstance(track_id, str) and _TRACK_ID.fullmatch(track_id)):
-            raise ValueError(
-                f"track_id must be 1 to 128 characters of letters, digits and . _ : / @ -, got {track_id!r}"
-            )
-        return cls(
-            frame_id=str(frame_id),
-            roi=box,
-            classes=names,
-            max_instances=None if max_instances is None else int(max_instances),
-            min_score=None if min_score is None else float(min_score),
-            max_depth=None if max_depth is None else float(max_depth),
-            icp=None if icp is None else bool(icp),
-            stop_early=stop_early,
-            track=track,
-            track_id=track_id,
-            passes=passes,
-        )
-
-    def query(self) -> dict[str, str]:
-        """The HTTP query parameters."""
-        params: dict[str, str] = {"frame_id": self.frame_id}
-        if self.roi is not None:
-            params["roi"] = ",".join(repr(v) for v in self.roi)
-        if self.classes is not None:
-            params["classes"] = ",".join(self.classes)
-        if self.max_instances is not None:
-            params["max_instances"] = str(self.max_instances)
-        if self.min_score is not None:
-            params["min_score"] = repr(self.min_score)
-        if self.stop_early:
-            params["stop_early"] = "true"
-        if self.max_depth is not None:
-            params["max_depth"] = repr(self.max_depth)
-        if self.icp is not None:
-            params["icp"] = "true" if self.icp else "false"
-        if self.track_id is not None:
-            params["track_id"] = self.track_id
-        if self.passes is not None:
-            params["passes"] = str(self.passes)
-        return params
 
 
 @dataclasses.dataclass(frozen=True)
@@ -282,12 +159,19 @@ def encode_cloud(points: Any) -> tuple[bytes, int]:
     return np.ascontiguousarray(array).tobytes(), int(array.shape[0])
 
 
-def encode_depth(depth: Any) -> tuple[bytes, tuple[int, int]]:
-    """``(H, W)`` uint16 or float depth -> (``.npy`` bytes, ``(H, W)``).
+def encode_depth(depth: Any) -> tuple[bytes, str, tuple[int, int]]:
+    """``(H, W)`` uint16 or float depth -> (``.npy`` bytes, ``"npy"``, ``(H, W)``); the bytes of a PNG file
+    -> (those bytes, ``"png"``, ``(H, W)`` from its header), sent as they are.
 
     Raises:
         ValueError: not 2-D, empty, or of another dtype.
     """
+    if isinstance(depth, (bytes, bytearray, memoryview)):
+        data = bytes(depth)
+        if not (data.startswith(PNG_SIGNATURE) and len(data) >= 24 and data[12:16] == b"IHDR"):
+            raise ValueError("depth given as bytes must be a PNG file (a 16-bit single-channel image)")
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        return data, "png", (height, width)
     array = np.asarray(depth)
     if array.ndim != 2 or array.size == 0:
         raise ValueError(f"depth must be a non-empty 2-D (H, W) image, got shape {array.shape}")
@@ -297,7 +181,7 @@ def encode_depth(depth: Any) -> tuple[bytes, tuple[int, int]]:
         array = array.astype(np.float32)
     buf = io.BytesIO()
     np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    return buf.getvalue(), (int(array.shape[0]), int(array.shape[1]))
+    return buf.getvalue(), "npy", (int(array.shape[0]), int(array.shape[1]))
 
 
 def check_depth_scale(depth_scale: Any) -> float:
@@ -336,3 +220,104 @@ class RetryPolicy:
         base = min(self.max_backoff, self.backoff * (2.0**retry))
         base *= 1.0 - self.jitter * random.random()
         return max(base, retry_after or 0.0)
+
+
+async def retrying(policy: RetryPolicy, attempt: Callable[[], Awaitable[T]]) -> T:
+    """``await attempt()``, again after :meth:`RetryPolicy.delay` while it raises a retryable
+    :class:`PoseServiceError` and retries are left; the error raised says how many attempts were made."""
+    attempts = policy.retries + 1
+    for n in range(attempts):
+        try:
+            return await attempt()
+        except PoseServiceError as error:
+            if not error.retryable or n + 1 >= attempts:
+                raise error.with_attempts(n + 1) from None
+            wait = policy.delay(n, error.retry_after)
+        await asyncio.sleep(wait)
+    raise AssertionError("unreachable")
+
+
+@dataclasses.dataclass(frozen=True)
+class ClientConfig:
+    """What a client was made with, checked: the transports are built from it."""
+
+    url: str
+    endpoint: Endpoint
+    api_key: str | None
+    timeout: float
+    policy: RetryPolicy
+    user_agent: str
+
+    @classmethod
+    def parse(
+        cls, url: str, api_key: str | None, timeout: float, retries: int, backoff: float, max_backoff: float
+    ) -> ClientConfig:
+        from slprnet_client import __version__
+
+        endpoint = parse_endpoint(url)
+        if not (math.isfinite(float(timeout)) and timeout > 0):
+            raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
+        policy = RetryPolicy(retries=int(retries), backoff=float(backoff), max_backoff=float(max_backoff))
+        return cls(url, endpoint, api_key or None, float(timeout), policy, f"slprnet-client/{__version__}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """An encoded request, transport-neutral: a cloud (``data``, ``n`` points) or a depth image (``data``
+    in ``encoding``, ``intrinsics``, ``depth_scale``)."""
+
+    options: EstimateOptions
+    data: bytes
+    n: int = 0
+    encoding: str | None = None  # a depth image's: "npy" or "png"; None: a cloud
+    intrinsics: Intrinsics | None = None
+    depth_scale: float = 0.0
+
+
+def prepare_cloud(points: Any, options: EstimateOptions) -> Prepared:
+    data, n = encode_cloud(points)
+    return Prepared(options, data, n=n)
+
+
+def prepare_depth(depth: Any, intrinsics: Any, depth_scale: Any, options: EstimateOptions) -> Prepared:
+    data, encoding, shape = encode_depth(depth)
+    if depth_scale is None:
+        raise ValueError("depth_scale (metres per depth unit, e.g. 0.001 for millimetres) is required")
+    k = Intrinsics.coerce(intrinsics, shape)
+    return Prepared(
+        options, data, encoding=encoding, intrinsics=k, depth_scale=check_depth_scale(depth_scale)
+    )
+
+
+def prepare_frame(
+    frame: Any, index: int, intrinsics: Any, depth_scale: Any, options: EstimateOptions
+) -> Prepared:
+    """One stream frame: a :class:`Frame`, a ``(frame_id, data)`` pair, or bare data.
+
+    Bare data is a point cloud when it is an ``(N, 3)`` float array, else a depth image (a 2-D array or
+    a PNG file's bytes).
+    """
+    try:
+        if isinstance(frame, tuple) and len(frame) == 2 and isinstance(frame[0], str):
+            options = dataclasses.replace(options, frame_id=frame[0])
+            frame = frame[1]
+        if isinstance(frame, Frame):
+            if (frame.points is None) == (frame.depth is None):
+                raise ValueError("a Frame needs exactly one of points or depth")
+            options = dataclasses.replace(options, frame_id=frame.frame_id or options.frame_id)
+            if frame.points is not None:
+                return prepare_cloud(frame.points, options)
+            return prepare_depth(
+                frame.depth,
+                frame.intrinsics if frame.intrinsics is not None else intrinsics,
+                frame.depth_scale if frame.depth_scale is not None else depth_scale,
+                options,
+            )
+        if isinstance(frame, (bytes, bytearray, memoryview)):
+            return prepare_depth(frame, intrinsics, depth_scale, options)
+        array = np.asarray(frame)
+        if array.ndim == 2 and array.shape[1] == 3 and array.dtype != np.uint16:
+            return prepare_cloud(array, options)
+        return prepare_depth(array, intrinsics, depth_scale, options)
+    except ValueError as exc:
+        raise ValueError(f"stream frame {index}: {exc}") from None

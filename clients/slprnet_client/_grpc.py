@@ -1,4 +1,5 @@
-"""gRPC transport (``slprnet.v1.PoseEstimation``), blocking and ``grpc.aio``, with retries.
+"""gRPC transport (``slprnet.v1.PoseEstimation``) on ``grpc.aio``, with retries; the blocking client
+runs it on its own loop.
 
 The messages and stub are generated from the service's own ``.proto`` (:mod:`slprnet_client._proto`).
 Health uses the standard ``grpc.health.v1.Health/Check``; its two messages are declared here in a private
@@ -8,21 +9,21 @@ descriptor pool (wire-compatible with the standard ones) so that the SDK needs n
 
 from __future__ import annotations
 
-import asyncio
+import dataclasses
 import functools
-import time
-from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator
+from collections.abc import AsyncIterable, AsyncIterator
 from typing import Any
 
 import grpc
 
-from slprnet_client._common import MAX_MESSAGE_BYTES, Endpoint, EstimateOptions, Intrinsics, RetryPolicy
+from slprnet_client._common import MAX_MESSAGE_BYTES, ClientConfig, Endpoint, Prepared, retrying
 from slprnet_client._proto import pose_estimation_pb2 as pb
 from slprnet_client._proto import pose_estimation_pb2_grpc as pb_grpc
-from slprnet_client.errors import RETRYABLE_GRPC, PoseServiceError
+from slprnet_client.errors import PoseServiceError
+from slprnet_client.options import EstimateOptions
 from slprnet_client.results import Health, ModelInfo, PoseResult, StreamResult
 
-__all__ = ["AsyncGrpcTransport", "GrpcTransport", "cloud_request", "depth_request"]
+__all__ = ["GrpcTransport", "proto_options", "request"]
 
 API_KEY_METADATA = "x-api-key"
 SERVICE_NAME = "slprnet.v1.PoseEstimation"
@@ -66,54 +67,47 @@ def _health_messages() -> tuple[Any, Any]:
 SERVING = 1
 
 
-def _proto_options(options: EstimateOptions) -> Any:
+# Options that are fields of the request rather than of its ``EstimateOptions`` message.
+REQUEST_FIELDS = ("frame_id",)
+DEPTH_ENCODINGS = {"npy": pb.DEPTH_ENCODING_NPY, "png": pb.DEPTH_ENCODING_PNG}
+
+
+def proto_options(options: EstimateOptions) -> Any:
+    """The ``EstimateOptions`` message: every option that is set, into the field of its name."""
     msg = pb.EstimateOptions()
-    if options.roi is not None:
-        lo, hi = options.roi[:3], options.roi[3:]
-        msg.roi.CopyFrom(
-            pb.Box(min=pb.Vector3(x=lo[0], y=lo[1], z=lo[2]), max=pb.Vector3(x=hi[0], y=hi[1], z=hi[2]))
-        )
-    if options.classes is not None:
-        msg.classes.extend(options.classes)
-    if options.max_instances is not None:
-        msg.max_instances = options.max_instances
-    if options.icp is not None:
-        msg.icp = options.icp
-    if options.max_depth is not None:
-        msg.max_depth = options.max_depth
-    if options.min_score is not None:
-        msg.min_score = options.min_score
-    msg.stop_early = options.stop_early
-    if options.track is not None:
-        msg.track = options.track
-    if options.track_id is not None:
-        msg.track_id = options.track_id
-    if options.passes is not None:
-        msg.passes = options.passes
+    for field in dataclasses.fields(options):
+        value = getattr(options, field.name)
+        if value is None or field.name in REQUEST_FIELDS:
+            continue
+        if field.name == "roi":
+            lo, hi = value[:3], value[3:]
+            msg.roi.CopyFrom(
+                pb.Box(min=pb.Vector3(x=lo[0], y=lo[1], z=lo[2]), max=pb.Vector3(x=hi[0], y=hi[1], z=hi[2]))
+            )
+        elif isinstance(value, tuple):
+            getattr(msg, field.name).extend(value)
+        else:
+            setattr(msg, field.name, value)
     return msg
 
 
-def cloud_request(data: bytes, n: int, options: EstimateOptions) -> Any:
-    """An ``EstimatePosesRequest`` carrying a packed float32 cloud of ``n`` points."""
-    return pb.EstimatePosesRequest(
-        cloud=pb.PointCloud(data=data, point_count=n),
-        options=_proto_options(options),
-        frame_id=options.frame_id,
-    )
-
-
-def depth_request(data: bytes, k: Intrinsics, depth_scale: float, options: EstimateOptions) -> Any:
-    """An ``EstimatePosesRequest`` carrying an ``.npy`` depth image."""
-    return pb.EstimatePosesRequest(
-        depth=pb.DepthImage(
-            data=data,
-            encoding=pb.DEPTH_ENCODING_NPY,
-            intrinsics=pb.Intrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height),
-            depth_scale=depth_scale,
-        ),
-        options=_proto_options(options),
-        frame_id=options.frame_id,
-    )
+def request(p: Prepared) -> Any:
+    """The ``EstimatePosesRequest`` of a prepared cloud or depth image."""
+    msg = pb.EstimatePosesRequest(options=proto_options(p.options), frame_id=p.options.frame_id)
+    if p.encoding is None:
+        msg.cloud.CopyFrom(pb.PointCloud(data=p.data, point_count=p.n))
+    else:
+        k = p.intrinsics
+        assert k is not None
+        msg.depth.CopyFrom(
+            pb.DepthImage(
+                data=p.data,
+                encoding=DEPTH_ENCODINGS[p.encoding],
+                intrinsics=pb.Intrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height),
+                depth_scale=p.depth_scale,
+            )
+        )
+    return msg
 
 
 def _trailer(metadata: Any, key: str) -> str | None:
@@ -163,102 +157,22 @@ def _stream_result(reply: Any) -> StreamResult:
     )
 
 
-def _channel(endpoint: Endpoint, aio: bool) -> Any:
+def _channel(endpoint: Endpoint) -> Any:
     target = endpoint.host_port
-    module = grpc.aio if aio else grpc
     if endpoint.secure:
-        return module.secure_channel(target, grpc.ssl_channel_credentials(), options=CHANNEL_OPTIONS)
-    return module.insecure_channel(target, options=CHANNEL_OPTIONS)
-
-
-def _retryable(error: PoseServiceError) -> bool:
-    return error.code in RETRYABLE_GRPC and error.retryable
+        return grpc.aio.secure_channel(target, grpc.ssl_channel_credentials(), options=CHANNEL_OPTIONS)
+    return grpc.aio.insecure_channel(target, options=CHANNEL_OPTIONS)
 
 
 class GrpcTransport:
-    """Blocking gRPC transport over one channel."""
+    """gRPC over one ``grpc.aio`` channel (made on the loop that uses it)."""
 
-    def __init__(
-        self, endpoint: Endpoint, api_key: str | None, timeout: float, policy: RetryPolicy, user_agent: str
-    ) -> None:
-        self.target = endpoint.host_port
-        self.timeout = timeout
-        self.policy = policy
-        self.metadata = ((API_KEY_METADATA, api_key),) if api_key else ()
-        self.channel = _channel(endpoint, aio=False)
-        self.stub = pb_grpc.PoseEstimationStub(self.channel)
-        req, resp = _health_messages()
-        self._health = self.channel.unary_unary(
-            HEALTH_CHECK, request_serializer=req.SerializeToString, response_deserializer=resp.FromString
-        )
-
-    def close(self) -> None:
-        self.channel.close()
-
-    def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
-        limit = self.timeout if timeout is None else timeout
-        attempts = self.policy.retries + 1
-        for attempt in range(attempts):
-            try:
-                return method(request, timeout=limit, metadata=self.metadata)
-            except grpc.RpcError as exc:
-                error = rpc_error(exc, self.target)
-            if not _retryable(error) or attempt + 1 >= attempts:
-                raise error.with_attempts(attempt + 1)
-            time.sleep(self.policy.delay(attempt, error.retry_after))
-        raise AssertionError("unreachable")
-
-    def estimate_cloud(
-        self, data: bytes, n: int, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        return PoseResult.from_proto(
-            self._call(self.stub.EstimatePoses, cloud_request(data, n, options), timeout)
-        )
-
-    def estimate_depth(
-        self, data: bytes, k: Intrinsics, depth_scale: float, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        request = depth_request(data, k, depth_scale, options)
-        return PoseResult.from_proto(self._call(self.stub.EstimatePoses, request, timeout))
-
-    def model_info(self, timeout: float | None) -> ModelInfo:
-        return ModelInfo.from_proto(self._call(self.stub.GetModelInfo, pb.GetModelInfoRequest(), timeout))
-
-    def health(self, timeout: float | None) -> Health:
-        req, _ = _health_messages()
-        try:
-            reply = self._health(
-                req(service=SERVICE_NAME), timeout=self.timeout if timeout is None else timeout
-            )
-        except grpc.RpcError as exc:
-            error = rpc_error(exc, self.target)
-            return Health(live=error.code != "UNAVAILABLE", ready=False, detail=str(error))
-        if reply.status == SERVING:
-            return Health(live=True, ready=True)
-        return Health(live=True, ready=False, detail=f"health status {reply.status} (not serving)")
-
-    def stream(self, requests: Iterable[Any]) -> Iterator[StreamResult]:
-        call = self.stub.StreamPoses(iter(requests), metadata=self.metadata)
-        try:
-            for reply in call:
-                yield _stream_result(reply)
-        except grpc.RpcError as exc:
-            raise rpc_error(exc, self.target) from None
-        finally:
-            call.cancel()
-
-
-class AsyncGrpcTransport:
-    """The same over ``grpc.aio``."""
-
-    def __init__(
-        self, endpoint: Endpoint, api_key: str | None, timeout: float, policy: RetryPolicy, user_agent: str
-    ) -> None:
-        self.target = endpoint.host_port
-        self.timeout = timeout
-        self.policy = policy
-        self.metadata = ((API_KEY_METADATA, api_key),) if api_key else ()
-        self.channel = _channel(endpoint, aio=True)
+    def __init__(self, config: ClientConfig) -> None:
+        self.target = config.endpoint.host_port
+        self.timeout = config.timeout
+        self.policy = config.policy
+        self.metadata = ((API_KEY_METADATA, config.api_key),) if config.api_key else ()
+        self.channel = _channel(config.endpoint)
         self.stub = pb_grpc.PoseEstimationStub(self.channel)
         req, resp = _health_messages()
         self._health = self.channel.unary_unary(
@@ -268,32 +182,19 @@ class AsyncGrpcTransport:
     async def close(self) -> None:
         await self.channel.close()
 
-    async def _call(self, method: Any, request: Any, timeout: float | None) -> Any:
+    async def _call(self, method: Any, message: Any, timeout: float | None) -> Any:
         limit = self.timeout if timeout is None else timeout
-        attempts = self.policy.retries + 1
-        for attempt in range(attempts):
+
+        async def attempt() -> Any:
             try:
-                return await method(request, timeout=limit, metadata=self.metadata)
+                return await method(message, timeout=limit, metadata=self.metadata)
             except grpc.RpcError as exc:
-                error = rpc_error(exc, self.target)
-            if not _retryable(error) or attempt + 1 >= attempts:
-                raise error.with_attempts(attempt + 1)
-            await asyncio.sleep(self.policy.delay(attempt, error.retry_after))
-        raise AssertionError("unreachable")
+                raise rpc_error(exc, self.target) from None
 
-    async def estimate_cloud(
-        self, data: bytes, n: int, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        reply = await self._call(self.stub.EstimatePoses, cloud_request(data, n, options), timeout)
-        return PoseResult.from_proto(reply)
+        return await retrying(self.policy, attempt)
 
-    async def estimate_depth(
-        self, data: bytes, k: Intrinsics, depth_scale: float, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        reply = await self._call(
-            self.stub.EstimatePoses, depth_request(data, k, depth_scale, options), timeout
-        )
-        return PoseResult.from_proto(reply)
+    async def estimate(self, p: Prepared, timeout: float | None) -> PoseResult:
+        return PoseResult.from_proto(await self._call(self.stub.EstimatePoses, request(p), timeout))
 
     async def model_info(self, timeout: float | None) -> ModelInfo:
         return ModelInfo.from_proto(
@@ -313,8 +214,12 @@ class AsyncGrpcTransport:
             return Health(live=True, ready=True)
         return Health(live=True, ready=False, detail=f"health status {reply.status} (not serving)")
 
-    async def stream(self, requests: AsyncIterable[Any]) -> AsyncIterator[StreamResult]:
-        call = self.stub.StreamPoses(requests.__aiter__(), metadata=self.metadata)
+    async def stream(self, frames: AsyncIterable[Prepared]) -> AsyncIterator[StreamResult]:
+        async def requests() -> AsyncIterator[Any]:
+            async for p in frames:
+                yield request(p)
+
+        call = self.stub.StreamPoses(requests(), metadata=self.metadata)
         try:
             async for reply in call:
                 yield _stream_result(reply)

@@ -1,14 +1,15 @@
-"""HTTP transport (httpx), synchronous and asynchronous, with retries.
+"""HTTP transport (``httpx.AsyncClient``), with retries; the blocking client runs it on its own loop.
 
 Requests follow the service's OpenAPI document: ``POST /v1/poses`` with an ``application/octet-stream``
-body (float32 ``x, y, z``), ``POST /v1/poses/depth`` with an ``application/x-npy`` depth image and the
-intrinsics as query parameters, ``GET /v1/models``, ``GET /readyz``. Errors are RFC 9457 problem+json;
-their ``detail`` becomes :attr:`PoseServiceError.detail`.
+body (float32 ``x, y, z``), ``POST /v1/poses/depth`` with an ``application/x-npy`` (or ``image/png``)
+depth image and the intrinsics as query parameters, the options as query parameters named as their
+:class:`~slprnet_client.options.EstimateOptions` fields; ``GET /v1/models``, ``GET /readyz``. Errors are
+RFC 9457 problem+json; their ``detail`` becomes :attr:`PoseServiceError.detail`.
 """
 
 from __future__ import annotations
 
-import asyncio
+import dataclasses
 import email.utils
 import math
 import time
@@ -16,11 +17,14 @@ from typing import Any
 
 import httpx
 
-from slprnet_client._common import Endpoint, EstimateOptions, Intrinsics, RetryPolicy
+from slprnet_client._common import ClientConfig, Prepared, retrying
 from slprnet_client.errors import PoseServiceError
+from slprnet_client.options import STREAM_ONLY, EstimateOptions
 from slprnet_client.results import Health, ModelInfo, PoseResult
 
-__all__ = ["AsyncHttpTransport", "HttpTransport"]
+__all__ = ["HttpTransport", "query"]
+
+DEPTH_TYPES = {"npy": "application/x-npy", "png": "image/png"}
 
 API_KEY_HEADER = "X-API-Key"
 
@@ -73,28 +77,43 @@ def _transport_error(exc: httpx.HTTPError, base: str, timeout: float) -> PoseSer
     return PoseServiceError(f"cannot reach {base}: {exc or type(exc).__name__}", code="UNAVAILABLE")
 
 
-def _cloud_request(data: bytes, options: EstimateOptions) -> dict[str, Any]:
-    return {
-        "method": "POST",
-        "url": "/v1/poses",
-        "params": options.query(),
-        "content": data,
-        "headers": {"Content-Type": "application/octet-stream"},
-    }
+def _text(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, tuple):
+        return ",".join(_text(v) for v in value)
+    return str(value)
 
 
-def _depth_request(
-    data: bytes, k: Intrinsics, depth_scale: float, options: EstimateOptions
-) -> dict[str, Any]:
-    params = options.query()
-    params.update({"fx": repr(k.fx), "fy": repr(k.fy), "cx": repr(k.cx), "cy": repr(k.cy)})
-    params.update({"width": str(k.width), "height": str(k.height), "depth_scale": repr(depth_scale)})
+def query(options: EstimateOptions) -> dict[str, str]:
+    """The HTTP query parameters: every option that is set, by its name (a stream's own options aside:
+    HTTP has no streams)."""
+    params = {}
+    for field in dataclasses.fields(options):
+        value = getattr(options, field.name)
+        if value is not None and field.name not in STREAM_ONLY:
+            params[field.name] = _text(value)
+    return params
+
+
+def _request(p: Prepared) -> dict[str, Any]:
+    params = query(p.options)
+    if p.encoding is None:
+        url, content_type = "/v1/poses", "application/octet-stream"
+    else:
+        k = p.intrinsics
+        assert k is not None
+        url, content_type = "/v1/poses/depth", DEPTH_TYPES[p.encoding]
+        params.update({"fx": repr(k.fx), "fy": repr(k.fy), "cx": repr(k.cx), "cy": repr(k.cy)})
+        params.update({"width": str(k.width), "height": str(k.height), "depth_scale": repr(p.depth_scale)})
     return {
         "method": "POST",
-        "url": "/v1/poses/depth",
+        "url": url,
         "params": params,
-        "content": data,
-        "headers": {"Content-Type": "application/x-npy"},
+        "content": p.data,
+        "headers": {"Content-Type": content_type},
     }
 
 
@@ -112,101 +131,35 @@ def _headers(api_key: str | None, user_agent: str) -> dict[str, str]:
 
 
 class HttpTransport:
-    """Blocking HTTP transport over one connection pool."""
+    """HTTP over one ``httpx.AsyncClient`` connection pool."""
 
-    def __init__(
-        self, endpoint: Endpoint, api_key: str | None, timeout: float, policy: RetryPolicy, user_agent: str
-    ) -> None:
-        self.base = endpoint.http_base
-        self.timeout = timeout
-        self.policy = policy
-        self.client = httpx.Client(base_url=self.base, headers=_headers(api_key, user_agent), timeout=timeout)
-
-    def close(self) -> None:
-        self.client.close()
-
-    def _send(self, request: dict[str, Any], timeout: float | None, retry: bool = True) -> httpx.Response:
-        limit = self.timeout if timeout is None else timeout
-        attempts = self.policy.retries + 1 if retry else 1
-        for attempt in range(attempts):
-            try:
-                response = self.client.request(**request, timeout=limit)
-            except httpx.HTTPError as exc:
-                error = _transport_error(exc, self.base, limit)
-            else:
-                if response.is_success:
-                    return response
-                error = problem_error(response)
-            if not error.retryable or attempt + 1 >= attempts:
-                raise error.with_attempts(attempt + 1)
-            time.sleep(self.policy.delay(attempt, error.retry_after))
-        raise AssertionError("unreachable")
-
-    def estimate_cloud(
-        self, data: bytes, n: int, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        return PoseResult.from_json(self._send(_cloud_request(data, options), timeout).json())
-
-    def estimate_depth(
-        self, data: bytes, k: Intrinsics, depth_scale: float, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        return PoseResult.from_json(self._send(_depth_request(data, k, depth_scale, options), timeout).json())
-
-    def model_info(self, timeout: float | None) -> ModelInfo:
-        return ModelInfo.from_json(self._send({"method": "GET", "url": "/v1/models"}, timeout).json())
-
-    def health(self, timeout: float | None) -> Health:
-        try:
-            response = self.client.get("/readyz", timeout=self.timeout if timeout is None else timeout)
-        except httpx.HTTPError as exc:
-            return Health(live=False, ready=False, detail=str(_transport_error(exc, self.base, self.timeout)))
-        return _health(response)
-
-
-class AsyncHttpTransport:
-    """The same over ``httpx.AsyncClient``."""
-
-    def __init__(
-        self, endpoint: Endpoint, api_key: str | None, timeout: float, policy: RetryPolicy, user_agent: str
-    ) -> None:
-        self.base = endpoint.http_base
-        self.timeout = timeout
-        self.policy = policy
+    def __init__(self, config: ClientConfig) -> None:
+        self.base = config.endpoint.http_base
+        self.timeout = config.timeout
+        self.policy = config.policy
         self.client = httpx.AsyncClient(
-            base_url=self.base, headers=_headers(api_key, user_agent), timeout=timeout
+            base_url=self.base, headers=_headers(config.api_key, config.user_agent), timeout=self.timeout
         )
 
     async def close(self) -> None:
         await self.client.aclose()
 
-    async def _send(
-        self, request: dict[str, Any], timeout: float | None, retry: bool = True
-    ) -> httpx.Response:
+    async def _send(self, request: dict[str, Any], timeout: float | None) -> httpx.Response:
         limit = self.timeout if timeout is None else timeout
-        attempts = self.policy.retries + 1 if retry else 1
-        for attempt in range(attempts):
+
+        async def attempt() -> httpx.Response:
             try:
                 response = await self.client.request(**request, timeout=limit)
             except httpx.HTTPError as exc:
-                error = _transport_error(exc, self.base, limit)
-            else:
-                if response.is_success:
-                    return response
-                error = problem_error(response)
-            if not error.retryable or attempt + 1 >= attempts:
-                raise error.with_attempts(attempt + 1)
-            await asyncio.sleep(self.policy.delay(attempt, error.retry_after))
-        raise AssertionError("unreachable")
+                raise _transport_error(exc, self.base, limit) from None
+            if not response.is_success:
+                raise problem_error(response)
+            return response
 
-    async def estimate_cloud(
-        self, data: bytes, n: int, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        return PoseResult.from_json((await self._send(_cloud_request(data, options), timeout)).json())
+        return await retrying(self.policy, attempt)
 
-    async def estimate_depth(
-        self, data: bytes, k: Intrinsics, depth_scale: float, options: EstimateOptions, timeout: float | None
-    ) -> PoseResult:
-        response = await self._send(_depth_request(data, k, depth_scale, options), timeout)
+    async def estimate(self, p: Prepared, timeout: float | None) -> PoseResult:
+        response = await self._send(_request(p), timeout)
         return PoseResult.from_json(response.json())
 
     async def model_info(self, timeout: float | None) -> ModelInfo:

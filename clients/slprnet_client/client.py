@@ -1,9 +1,14 @@
-"""``PoseClient`` (blocking) and ``AsyncPoseClient``: one API over HTTP or gRPC.
+"""``AsyncPoseClient`` (asyncio) and ``PoseClient`` (blocking): one API over HTTP or gRPC.
 
 The transport follows the URL's scheme: ``http://host:8000`` (or ``https://``) talks to the HTTP API,
 ``grpc://host:50051`` (or ``grpcs://``) to ``slprnet.v1.PoseEstimation``. Every method exists for both;
 :meth:`PoseClient.stream` is gRPC's bidirectional stream (latest frame wins under backpressure) and, over
-HTTP, a sequence of plain requests.
+HTTP, a sequence of plain requests. Request options are one :class:`~slprnet_client.options.EstimateOptions`
+and/or its fields as keyword arguments.
+
+The client is written once, for asyncio (:class:`AsyncPoseClient`, over the transports of
+:mod:`slprnet_client._http` and :mod:`slprnet_client._grpc`); :class:`PoseClient` runs one on an event loop
+of its own, in a background thread, and waits for its answers.
 
 Failures raise :class:`~slprnet_client.errors.PoseServiceError`. Unary calls that failed because the
 server was not ready, overloaded or unreachable (HTTP 503, gRPC UNAVAILABLE, RESOURCE_EXHAUSTED with a
@@ -18,112 +23,30 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
 import hashlib
-import math
+import threading
 import time
 import uuid
-from collections.abc import AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
-from typing import Any
+import weakref
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Coroutine, Iterable, Iterator, Mapping
+from typing import Any, Concatenate, ParamSpec, TypeVar
 
-import numpy as np
-
-from slprnet_client import __version__
 from slprnet_client._common import (
-    EstimateOptions,
-    Intrinsics,
-    RetryPolicy,
-    check_depth_scale,
-    encode_cloud,
-    encode_depth,
-    parse_endpoint,
+    ClientConfig,
+    Prepared,
+    prepare_cloud,
+    prepare_depth,
+    prepare_frame,
 )
 from slprnet_client.errors import PoseServiceError
-from slprnet_client.results import Frame, Health, ModelInfo, PoseResult, StreamResult
+from slprnet_client.options import EstimateOptions, resolve
+from slprnet_client.results import Health, ModelInfo, PoseResult, StreamResult
 
 __all__ = ["AsyncPoseClient", "PoseClient"]
 
-USER_AGENT = f"slprnet-client/{__version__}"
-
-
-class _Prepared:
-    """An encoded request, transport-neutral: a cloud ``(data, n)`` or a depth image."""
-
-    def __init__(
-        self,
-        options: EstimateOptions,
-        cloud: tuple[bytes, int] | None = None,
-        depth: tuple[bytes, Intrinsics, float] | None = None,
-    ) -> None:
-        self.options = options
-        self.cloud = cloud
-        self.depth = depth
-
-
-def _prepare_cloud(points: Any, options: EstimateOptions) -> _Prepared:
-    return _Prepared(options, cloud=encode_cloud(points))
-
-
-def _prepare_depth(depth: Any, intrinsics: Any, depth_scale: Any, options: EstimateOptions) -> _Prepared:
-    data, shape = encode_depth(depth)
-    if depth_scale is None:
-        raise ValueError("depth_scale (metres per depth unit, e.g. 0.001 for millimetres) is required")
-    return _Prepared(
-        options, depth=(data, Intrinsics.coerce(intrinsics, shape), check_depth_scale(depth_scale))
-    )
-
-
-def _prepare_frame(
-    frame: Any, index: int, intrinsics: Any, depth_scale: Any, options: EstimateOptions
-) -> _Prepared:
-    """One stream frame: a :class:`Frame`, a ``(frame_id, array)`` pair, or a bare array.
-
-    A bare ``(N, 3)`` array is a point cloud, any other 2-D array a depth image.
-    """
-    frame_id = None
-    if isinstance(frame, tuple) and len(frame) == 2 and isinstance(frame[0], str):
-        frame_id, frame = frame
-    if isinstance(frame, Frame):
-        if (frame.points is None) == (frame.depth is None):
-            raise ValueError(f"stream frame {index}: a Frame needs exactly one of points or depth")
-        opts = EstimateOptions.build(
-            **{**_option_dict(options), "frame_id": frame.frame_id or options.frame_id}
-        )
-        if frame.points is not None:
-            return _prepare_cloud(frame.points, opts)
-        return _prepare_depth(
-            frame.depth,
-            frame.intrinsics if frame.intrinsics is not None else intrinsics,
-            frame.depth_scale if frame.depth_scale is not None else depth_scale,
-            opts,
-        )
-    array = np.asarray(frame)
-    opts = (
-        options
-        if frame_id is None
-        else EstimateOptions.build(**{**_option_dict(options), "frame_id": frame_id})
-    )
-    if array.ndim == 2 and array.shape[1] == 3 and array.dtype != np.uint16:
-        return _prepare_cloud(array, opts)
-    try:
-        return _prepare_depth(array, intrinsics, depth_scale, opts)
-    except ValueError as exc:
-        raise ValueError(f"stream frame {index}: {exc}") from None
-
-
-def _option_dict(options: EstimateOptions) -> dict[str, Any]:
-    return {
-        "frame_id": options.frame_id,
-        "roi": options.roi,
-        "classes": options.classes,
-        "max_instances": options.max_instances,
-        "min_score": options.min_score,
-        "max_depth": options.max_depth,
-        "icp": options.icp,
-        "stop_early": options.stop_early,
-        "track": options.track,
-        "track_id": options.track_id,
-        "passes": options.passes,
-    }
+T = TypeVar("T")
+P = ParamSpec("P")
 
 
 def _http_stream_options(options: EstimateOptions, stream_key: str) -> EstimateOptions:
@@ -136,6 +59,8 @@ def _http_stream_options(options: EstimateOptions, stream_key: str) -> EstimateO
 
 
 class _ClientBase:
+    """What both clients are made with (see :class:`PoseClient`), checked before anything opens."""
+
     def __init__(
         self,
         url: str,
@@ -145,314 +70,37 @@ class _ClientBase:
         backoff: float = 0.25,
         max_backoff: float = 8.0,
     ) -> None:
-        self.endpoint = parse_endpoint(url)
-        self.url = url
-        if not (math.isfinite(float(timeout)) and timeout > 0):
-            raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
-        self.timeout = float(timeout)
-        self.policy = RetryPolicy(
-            retries=int(retries), backoff=float(backoff), max_backoff=float(max_backoff)
-        )
-        self.api_key = api_key or None
+        self._open(ClientConfig.parse(url, api_key, timeout, retries, backoff, max_backoff))
 
-    @property
-    def transport(self) -> str:
-        """``"http"`` or ``"grpc"``."""
-        return self.endpoint.transport
+    config: ClientConfig
+
+    def _open(self, config: ClientConfig) -> None:
+        raise NotImplementedError
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}({self.url!r})"
-
-
-class PoseClient(_ClientBase):
-    """Blocking client of the SLPRNet pose service.
-
-    Args:
-        url: ``http://host:port``, ``https://host:port``, ``grpc://host:port`` or ``grpcs://host:port``.
-        api_key: sent as ``X-API-Key`` (HTTP) / ``x-api-key`` metadata (gRPC) when the server needs one.
-        timeout: seconds one attempt of a call may take.
-        retries: retries of a call that failed for a retryable reason (0 = none).
-        backoff: first retry delay in seconds; doubles with every retry.
-        max_backoff: cap of the exponential delay (a longer ``Retry-After`` still wins).
-
-    Use as a context manager, or call :meth:`close`.
-    """
-
-    def __init__(
-        self,
-        url: str,
-        api_key: str | None = None,
-        timeout: float = 120.0,
-        retries: int = 3,
-        backoff: float = 0.25,
-        max_backoff: float = 8.0,
-    ) -> None:
-        super().__init__(url, api_key, timeout, retries, backoff, max_backoff)
-        if self.transport == "http":
-            from slprnet_client._http import HttpTransport
-
-            self._t: Any = HttpTransport(self.endpoint, self.api_key, self.timeout, self.policy, USER_AGENT)
-        else:
-            from slprnet_client._grpc import GrpcTransport
-
-            self._t = GrpcTransport(self.endpoint, self.api_key, self.timeout, self.policy, USER_AGENT)
-
-    def close(self) -> None:
-        """Close the connection pool / channel."""
-        self._t.close()
-
-    def __enter__(self) -> PoseClient:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def estimate(
-        self,
-        points: Any,
-        *,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track_id: str | None = None,
-        passes: int | None = None,
-        timeout: float | None = None,
-    ) -> PoseResult:
-        """Poses of the instances in a point cloud.
-
-        Args:
-            points: ``(N, 3)`` camera-frame points in metres (NaN / Inf points are dropped by the server).
-            frame_id: echoed in the result.
-            roi: ``(6,)`` box ``xmin, ymin, zmin, xmax, ymax, zmax`` (camera frame, metres).
-            classes: report only these classes.
-            max_instances: at most this many detections, best score first.
-            min_score: drop detections below this score.
-            max_depth: ignore points farther than this z (metres).
-            icp: ICP refinement on / off (default: on).
-            stop_early: stop once ``max_instances`` parts score at least ``min_score``, searching them in
-                the network's order (a pick request's next parts, fast; see ``EstimateOptions``).
-            track_id: a name for a camera that stays put between requests: the server starts from the
-                poses of its newest answer with the same ``track_id``, refining the parts that stayed put
-                instead of searching them (``Detection.tracked``). Leave it out for a moving camera.
-            passes: network passes, 1 to 16 (default: the server's, 3): 1 halves a tracked pick
-                request's time but finds fewer parts of a whole frame.
-            timeout: seconds for this call (default: the client's).
-
-        Raises:
-            ValueError: malformed input (before anything is sent).
-            PoseServiceError: the server refused the request or could not be reached.
-        """
-        options = EstimateOptions.build(
-            frame_id,
-            roi,
-            classes,
-            max_instances,
-            min_score,
-            max_depth,
-            icp,
-            stop_early,
-            track_id=track_id,
-            passes=passes,
-        )
-        data, n = encode_cloud(points)
-        result: PoseResult = self._t.estimate_cloud(data, n, options, timeout)
-        return result
-
-    def estimate_depth(
-        self,
-        depth: Any,
-        intrinsics: Mapping[str, float] | Any,
-        depth_scale: float,
-        *,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track_id: str | None = None,
-        passes: int | None = None,
-        timeout: float | None = None,
-    ) -> PoseResult:
-        """Poses of the instances in a depth image.
-
-        Args:
-            depth: ``(H, W)`` uint16 or float depth in depth units; 0 = no measurement.
-            intrinsics: ``fx, fy, cx, cy`` in pixels (``width``, ``height`` optional, checked against
-                the image) as a mapping, or an object with those attributes.
-            depth_scale: metres per depth unit (0.001 for millimetres; 1.0 for a float image in metres).
-            Other arguments: as :meth:`estimate`.
-
-        Raises:
-            ValueError: malformed input (before anything is sent).
-            PoseServiceError: the server refused the request or could not be reached.
-        """
-        options = EstimateOptions.build(
-            frame_id,
-            roi,
-            classes,
-            max_instances,
-            min_score,
-            max_depth,
-            icp,
-            stop_early,
-            track_id=track_id,
-            passes=passes,
-        )
-        prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
-        assert prepared.depth is not None
-        data, k, scale = prepared.depth
-        result: PoseResult = self._t.estimate_depth(data, k, scale, options, timeout)
-        return result
-
-    def model_info(self, timeout: float | None = None) -> ModelInfo:
-        """The served model: classes, symmetries, diameters, N, K, version."""
-        info: ModelInfo = self._t.model_info(timeout)
-        return info
-
-    def health(self, timeout: float | None = None) -> Health:
-        """Liveness and readiness; never raises (an unreachable server is ``live=False``)."""
-        health: Health = self._t.health(timeout)
-        return health
-
-    def wait_ready(self, timeout: float = 60.0, interval: float = 0.25) -> Health:
-        """Poll :meth:`health` until the server is ready.
-
-        Raises:
-            PoseServiceError: not ready within ``timeout`` seconds (code ``DEADLINE_EXCEEDED``).
-        """
-        deadline = time.monotonic() + timeout
-        while True:
-            health = self.health(timeout=min(self.timeout, max(0.5, timeout)))
-            if health.ready:
-                return health
-            if time.monotonic() >= deadline:
-                raise PoseServiceError(
-                    f"server {self.url} not ready within {timeout:g} s: {health.detail}",
-                    code="DEADLINE_EXCEEDED",
-                )
-            time.sleep(interval)
-
-    def stream(
-        self,
-        frames: Iterable[Any],
-        *,
-        intrinsics: Mapping[str, float] | Any = None,
-        depth_scale: float | None = None,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track: bool | None = None,
-        passes: int | None = None,
-    ) -> Iterator[StreamResult]:
-        """Send frames and yield one :class:`StreamResult` per answered frame, as results arrive.
-
-        Over gRPC the frames go out as fast as ``frames`` yields them; when they come faster than the
-        server estimates, it answers the newest one and skips older waiting ones (``frames_dropped``).
-        A bad frame yields a result with ``error`` set and the stream goes on. Over HTTP each frame is
-        one request, in order, none dropped. Streams are not retried.
-
-        Args:
-            frames: :class:`Frame` objects, ``(frame_id, array)`` pairs or bare arrays (an ``(N, 3)``
-                float array is a cloud, any other 2-D array a depth image).
-            intrinsics, depth_scale: for depth frames that do not carry their own.
-            track: each frame starts from the poses of the stream's last answer for the same
-                ``frame_id``, so parts that stayed put are refined instead of searched (None: on, over
-                gRPC the server's default; False for a camera that moves between frames). Over HTTP the
-                frames of one stream share a ``track_id`` of their own.
-            Other arguments: options applied to every frame, as :meth:`estimate`.
-
-        Raises:
-            ValueError: a malformed frame (the message names its index).
-            PoseServiceError: the stream itself failed (e.g. the server went away).
-        """
-        options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track, passes=passes
-        )
-        prepared = (_prepare_frame(f, i, intrinsics, depth_scale, options) for i, f in enumerate(frames))
-        if self.transport == "grpc":
-            from slprnet_client._grpc import cloud_request, depth_request
-
-            # grpc pulls requests on its own thread and would turn an exception there into a cancelled
-            # call: a malformed frame ends the requests instead, and its ValueError is raised here.
-            bad: list[ValueError] = []
-
-            def requests() -> Iterator[Any]:
-                try:
-                    for p in prepared:
-                        if p.cloud is not None:
-                            yield cloud_request(p.cloud[0], p.cloud[1], p.options)
-                        else:
-                            assert p.depth is not None
-                            yield depth_request(*p.depth, p.options)
-                except ValueError as exc:
-                    bad.append(exc)
-
-            try:
-                yield from self._t.stream(requests())
-            except PoseServiceError:
-                if bad:
-                    raise bad[0] from None
-                raise
-            if bad:
-                raise bad[0]
-            return
-        stream_key = uuid.uuid4().hex[:16]
-        for index, p in enumerate(prepared):
-            opts = _http_stream_options(p.options, stream_key)
-            try:
-                if p.cloud is not None:
-                    result = self._t.estimate_cloud(p.cloud[0], p.cloud[1], opts, None)
-                else:
-                    assert p.depth is not None
-                    result = self._t.estimate_depth(*p.depth, opts, None)
-                error = None
-            except PoseServiceError as exc:
-                if exc.retryable:
-                    raise
-                result, error = None, exc
-            yield StreamResult(p.options.frame_id, index, index + 1, 0, result, error)
+        return f"{type(self).__name__}({self.config.url!r})"
 
 
 class AsyncPoseClient(_ClientBase):
-    """The asyncio client: the same methods as :class:`PoseClient`, as coroutines.
+    """The client, for asyncio: every method a coroutine; :class:`PoseClient` runs the same ones, blocking.
 
     ``stream`` is an async generator and accepts an iterable or an async iterable of frames. Use as
     ``async with AsyncPoseClient(url) as client:``, or await :meth:`close`.
     """
 
-    def __init__(
-        self,
-        url: str,
-        api_key: str | None = None,
-        timeout: float = 120.0,
-        retries: int = 3,
-        backoff: float = 0.25,
-        max_backoff: float = 8.0,
-    ) -> None:
-        super().__init__(url, api_key, timeout, retries, backoff, max_backoff)
+    def _open(self, config: ClientConfig) -> None:
+        self.config = config
+        self.url, self.endpoint, self.timeout = config.url, config.endpoint, config.timeout
         if self.transport == "http":
-            from slprnet_client._http import AsyncHttpTransport
-
-            self._t: Any = AsyncHttpTransport(
-                self.endpoint, self.api_key, self.timeout, self.policy, USER_AGENT
-            )
+            from slprnet_client._http import HttpTransport as Transport
         else:
-            from slprnet_client._grpc import AsyncGrpcTransport
+            from slprnet_client._grpc import GrpcTransport as Transport  # type: ignore[assignment]
+        self._t: Any = Transport(config)
 
-            self._t = AsyncGrpcTransport(self.endpoint, self.api_key, self.timeout, self.policy, USER_AGENT)
+    @property
+    def transport(self) -> str:
+        """``"http"`` or ``"grpc"``."""
+        return self.endpoint.transport
 
     async def close(self) -> None:
         await self._t.close()
@@ -466,83 +114,71 @@ class AsyncPoseClient(_ClientBase):
     async def estimate(
         self,
         points: Any,
+        options: EstimateOptions | None = None,
         *,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track_id: str | None = None,
-        passes: int | None = None,
         timeout: float | None = None,
+        **option_values: Any,
     ) -> PoseResult:
-        """See :meth:`PoseClient.estimate`."""
-        options = EstimateOptions.build(
-            frame_id,
-            roi,
-            classes,
-            max_instances,
-            min_score,
-            max_depth,
-            icp,
-            stop_early,
-            track_id=track_id,
-            passes=passes,
-        )
-        data, n = encode_cloud(points)
-        result: PoseResult = await self._t.estimate_cloud(data, n, options, timeout)
-        return result
+        """Poses of the instances in a point cloud.
+
+        Args:
+            points: ``(N, 3)`` camera-frame points in metres (NaN / Inf points are dropped by the server).
+            options: the request's :class:`~slprnet_client.options.EstimateOptions` (``frame_id``,
+                ``roi``, ``classes``, ``max_instances``, ``min_score``, ``max_depth``, ``icp``,
+                ``stop_early``, ``track_id``, ``passes``: see there); default: the server's.
+            timeout: seconds for this call (default: the client's).
+            option_values: options as keyword arguments, over those of ``options``
+                (``client.estimate(points, max_instances=2)``).
+
+        Raises:
+            TypeError: a keyword argument that is no option of a single request (``track`` is a stream's).
+            ValueError: malformed input or options (before anything is sent).
+            PoseServiceError: the server refused the request or could not be reached.
+        """
+        opts = resolve(options, option_values, stream=False, method="estimate")
+        return await self._t.estimate(prepare_cloud(points, opts), timeout)
 
     async def estimate_depth(
         self,
         depth: Any,
         intrinsics: Mapping[str, float] | Any,
         depth_scale: float,
+        options: EstimateOptions | None = None,
         *,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track_id: str | None = None,
-        passes: int | None = None,
         timeout: float | None = None,
+        **option_values: Any,
     ) -> PoseResult:
-        """See :meth:`PoseClient.estimate_depth`."""
-        options = EstimateOptions.build(
-            frame_id,
-            roi,
-            classes,
-            max_instances,
-            min_score,
-            max_depth,
-            icp,
-            stop_early,
-            track_id=track_id,
-            passes=passes,
-        )
-        prepared = _prepare_depth(depth, intrinsics, depth_scale, options)
-        assert prepared.depth is not None
-        data, k, scale = prepared.depth
-        result: PoseResult = await self._t.estimate_depth(data, k, scale, options, timeout)
-        return result
+        """Poses of the instances in a depth image.
+
+        Args:
+            depth: ``(H, W)`` uint16 or float depth in depth units; 0 = no measurement. Or the bytes of
+                a 16-bit single-channel PNG file, sent as they are.
+            intrinsics: ``fx, fy, cx, cy`` in pixels (``width``, ``height`` optional, checked against
+                the image) as a mapping, or an object with those attributes.
+            depth_scale: metres per depth unit (0.001 for millimetres; 1.0 for a float image in metres).
+            Other arguments: as :meth:`estimate`.
+
+        Raises:
+            ValueError: malformed input (before anything is sent).
+            PoseServiceError: the server refused the request or could not be reached.
+        """
+        opts = resolve(options, option_values, stream=False, method="estimate_depth")
+        return await self._t.estimate(prepare_depth(depth, intrinsics, depth_scale, opts), timeout)
 
     async def model_info(self, timeout: float | None = None) -> ModelInfo:
-        info: ModelInfo = await self._t.model_info(timeout)
-        return info
+        """The served model: classes, symmetries, diameters, N, K, version."""
+        return await self._t.model_info(timeout)
 
     async def health(self, timeout: float | None = None) -> Health:
-        health: Health = await self._t.health(timeout)
-        return health
+        """Liveness and readiness; never raises (an unreachable server is ``live=False``)."""
+        return await self._t.health(timeout)
 
     async def wait_ready(self, timeout: float = 60.0, interval: float = 0.25) -> Health:
-        """See :meth:`PoseClient.wait_ready`."""
+        """Poll :meth:`health` until the server is ready.
+
+        Raises:
+            PoseServiceError: not ready within ``timeout`` seconds (code ``DEADLINE_EXCEEDED``).
+        """
         deadline = time.monotonic() + timeout
         while True:
             health = await self.health(timeout=min(self.timeout, max(0.5, timeout)))
@@ -558,76 +194,215 @@ class AsyncPoseClient(_ClientBase):
     async def stream(
         self,
         frames: Iterable[Any] | AsyncIterable[Any],
+        options: EstimateOptions | None = None,
         *,
         intrinsics: Mapping[str, float] | Any = None,
         depth_scale: float | None = None,
-        frame_id: str = "camera",
-        roi: Any = None,
-        classes: Sequence[str] | str | None = None,
-        max_instances: int | None = None,
-        min_score: float | None = None,
-        max_depth: float | None = None,
-        icp: bool | None = None,
-        stop_early: bool = False,
-        track: bool | None = None,
-        passes: int | None = None,
+        **option_values: Any,
     ) -> AsyncIterator[StreamResult]:
         """See :meth:`PoseClient.stream`."""
-        options = EstimateOptions.build(
-            frame_id, roi, classes, max_instances, min_score, max_depth, icp, stop_early, track, passes=passes
-        )
+        opts = resolve(options, option_values, stream=True, method="stream")
 
-        async def prepared() -> AsyncIterator[_Prepared]:
+        async def prepared() -> AsyncIterator[Prepared]:
             index = 0
             if isinstance(frames, AsyncIterable):
                 async for f in frames:
-                    yield _prepare_frame(f, index, intrinsics, depth_scale, options)
+                    yield prepare_frame(f, index, intrinsics, depth_scale, opts)
                     index += 1
             else:
                 for f in frames:
-                    yield _prepare_frame(f, index, intrinsics, depth_scale, options)
+                    yield prepare_frame(f, index, intrinsics, depth_scale, opts)
                     index += 1
 
-        if self.transport == "grpc":
-            from slprnet_client._grpc import cloud_request, depth_request
-
-            bad: list[ValueError] = []
-
-            async def requests() -> AsyncIterator[Any]:
+        if self.transport == "http":
+            index = 0
+            stream_key = uuid.uuid4().hex[:16]
+            async for p in prepared():
                 try:
-                    async for p in prepared():
-                        if p.cloud is not None:
-                            yield cloud_request(p.cloud[0], p.cloud[1], p.options)
-                        else:
-                            assert p.depth is not None
-                            yield depth_request(*p.depth, p.options)
-                except ValueError as exc:
-                    bad.append(exc)
-
-            try:
-                async for item in self._t.stream(requests()):
-                    yield item
-            except PoseServiceError:
-                if bad:
-                    raise bad[0] from None
-                raise
-            if bad:
-                raise bad[0]
+                    one = dataclasses.replace(p, options=_http_stream_options(p.options, stream_key))
+                    result, error = await self._t.estimate(one, None), None
+                except PoseServiceError as exc:
+                    if exc.retryable:
+                        raise
+                    result, error = None, exc
+                yield StreamResult(p.options.frame_id, index, index + 1, 0, result, error)
+                index += 1
             return
-        index = 0
-        stream_key = uuid.uuid4().hex[:16]
-        async for p in prepared():
-            opts = _http_stream_options(p.options, stream_key)
+        # grpc pulls the requests on a task of its own and would turn an exception there into a cancelled
+        # call: a malformed frame ends the requests instead, and its ValueError is raised here.
+        bad: list[ValueError] = []
+
+        async def guarded() -> AsyncIterator[Prepared]:
             try:
-                if p.cloud is not None:
-                    result = await self._t.estimate_cloud(p.cloud[0], p.cloud[1], opts, None)
-                else:
-                    assert p.depth is not None
-                    result = await self._t.estimate_depth(*p.depth, opts, None)
-                error = None
-            except PoseServiceError as exc:
-                if exc.retryable:
-                    raise
-                result, error = None, exc
-            yield StreamResult(p.options.frame_id, index, index + 1, 0, result, error)
-            index += 1
+                async for p in prepared():
+                    yield p
+            except ValueError as exc:
+                bad.append(exc)
+
+        try:
+            async for item in self._t.stream(guarded()):
+                yield item
+        except PoseServiceError:
+            if bad:
+                raise bad[0] from None
+            raise
+        if bad:
+            raise bad[0]
+
+
+def _stop(loop: asyncio.AbstractEventLoop) -> None:
+    if not loop.is_closed():
+        loop.call_soon_threadsafe(loop.stop)
+
+
+def _blocking(
+    method: Callable[Concatenate[AsyncPoseClient, P], Coroutine[Any, Any, T]],
+) -> Callable[Concatenate[PoseClient, P], T]:
+    """A method of :class:`PoseClient`: the :class:`AsyncPoseClient` coroutine of the same name, run on
+    the client's loop and waited for."""
+
+    @functools.wraps(method)
+    def blocking(self: PoseClient, *args: P.args, **kwargs: P.kwargs) -> T:
+        return self._run(method(self._core, *args, **kwargs))
+
+    return blocking
+
+
+async def _construct(config: ClientConfig) -> AsyncPoseClient:
+    core = AsyncPoseClient.__new__(AsyncPoseClient)
+    core._open(config)  # on the loop: a grpc.aio channel belongs to the loop it is made on
+    return core
+
+
+async def _next(items: AsyncIterator[T], end: Any) -> T | Any:
+    try:
+        return await items.__anext__()
+    except StopAsyncIteration:
+        return end
+
+
+async def _pulled(frames: Iterable[Any]) -> AsyncIterator[Any]:
+    """A blocking iterable as an async one: each item is taken in a worker thread, so an iterable that
+    waits (for a camera, or for the previous answer) never stalls the loop that answers it."""
+    loop = asyncio.get_running_loop()
+    items, end = iter(frames), object()
+    while (item := await loop.run_in_executor(None, next, items, end)) is not end:
+        yield item
+
+
+class PoseClient(_ClientBase):
+    """Blocking client of the SLPRNet pose service: an :class:`AsyncPoseClient` on a loop of its own.
+
+    Args:
+        url: ``http://host:port``, ``https://host:port``, ``grpc://host:port`` or ``grpcs://host:port``.
+        api_key: sent as ``X-API-Key`` (HTTP) / ``x-api-key`` metadata (gRPC) when the server needs one.
+        timeout: seconds one attempt of a call may take.
+        retries: retries of a call that failed for a retryable reason (0 = none).
+        backoff: first retry delay in seconds; doubles with every retry.
+        max_backoff: cap of the exponential delay (a longer ``Retry-After`` still wins).
+
+    Use as a context manager, or call :meth:`close`. One client may be used from several threads.
+    """
+
+    def _open(self, config: ClientConfig) -> None:
+        self.config = config
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="slprnet-client", daemon=True)
+        self._thread.start()
+        # An unclosed client's loop stops when the client is collected.
+        self._finalizer = weakref.finalize(self, _stop, self._loop)
+        try:
+            self._core = self._run(_construct(config))
+        except BaseException:
+            self._shutdown()
+            raise
+
+    def _run(self, call: Coroutine[Any, Any, T]) -> T:
+        future = asyncio.run_coroutine_threadsafe(call, self._loop)
+        try:
+            return future.result()
+        except BaseException:  # also an interrupt while waiting: the call must not go on unseen
+            future.cancel()
+            raise
+
+    def _shutdown(self) -> None:
+        self._finalizer()
+        self._thread.join(10)
+        if not self._thread.is_alive():
+            self._loop.close()
+
+    @property
+    def transport(self) -> str:
+        """``"http"`` or ``"grpc"``."""
+        return self.config.endpoint.transport
+
+    @property
+    def url(self) -> str:
+        return self.config.url
+
+    @property
+    def timeout(self) -> float:
+        return self.config.timeout
+
+    def close(self) -> None:
+        """Close the connection pool / channel."""
+        if self._loop.is_closed():
+            return
+        try:
+            self._run(self._core.close())
+        finally:
+            self._shutdown()
+
+    def __enter__(self) -> PoseClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    estimate = _blocking(AsyncPoseClient.estimate)
+    estimate_depth = _blocking(AsyncPoseClient.estimate_depth)
+    model_info = _blocking(AsyncPoseClient.model_info)
+    health = _blocking(AsyncPoseClient.health)
+    wait_ready = _blocking(AsyncPoseClient.wait_ready)
+
+    def stream(
+        self,
+        frames: Iterable[Any],
+        options: EstimateOptions | None = None,
+        *,
+        intrinsics: Mapping[str, float] | Any = None,
+        depth_scale: float | None = None,
+        **option_values: Any,
+    ) -> Iterator[StreamResult]:
+        """Send frames and yield one :class:`StreamResult` per answered frame, as results arrive.
+
+        Over gRPC the frames go out as fast as ``frames`` yields them; when they come faster than the
+        server estimates, it answers the newest one and skips older waiting ones (``frames_dropped``).
+        A bad frame yields a result with ``error`` set and the stream goes on. Over HTTP each frame is
+        one request, in order, none dropped. Streams are not retried.
+
+        Args:
+            frames: :class:`Frame` objects, ``(frame_id, data)`` pairs or bare data (an ``(N, 3)``
+                float array is a cloud, any other 2-D array or a PNG file's bytes a depth image).
+            options: applied to every frame (a frame's own ``frame_id`` aside); its ``track`` (None: on,
+                over gRPC the server's default; False for a camera that moves between frames) starts each
+                frame from the poses of the stream's last answer for the same ``frame_id``, so parts that
+                stayed put are refined instead of searched. Over HTTP the frames of one stream share a
+                ``track_id`` of their own. A stream takes no ``track_id``.
+            intrinsics, depth_scale: for depth frames that do not carry their own.
+            option_values: options as keyword arguments, over those of ``options``.
+
+        Raises:
+            ValueError: a malformed frame (the message names its index).
+            PoseServiceError: the stream itself failed (e.g. the server went away).
+        """
+        items: Any = self._core.stream(
+            _pulled(frames), options, intrinsics=intrinsics, depth_scale=depth_scale, **option_values
+        )
+        end = object()
+        try:
+            while (item := self._run(_next(items, end))) is not end:
+                yield item
+        finally:
+            if not self._loop.is_closed():
+                self._run(items.aclose())

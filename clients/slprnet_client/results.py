@@ -282,11 +282,23 @@ class ClassInfo:
 
 
 @dataclasses.dataclass(frozen=True)
+class RotationStageInfo:
+    """The served model's rotation stage: its version, grid size, crop points and hypotheses per part."""
+
+    version: str
+    grid_size: int
+    crop_points: int
+    hypotheses: int
+
+
+@dataclasses.dataclass(frozen=True)
 class ModelInfo:
     """The served model: classes, N (points per network input), K (sampled points), version.
 
     ``default_roi`` is the camera-frame box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` the server crops a
     frame sent without an roi to (the model's training crop, the bin's cavity), or None for no crop.
+    ``rotation_stage`` describes the model's rotation stage, or None when it has none (or the server
+    does not use it).
     """
 
     name: str
@@ -297,6 +309,7 @@ class ModelInfo:
     config_hash: str
     classes: tuple[ClassInfo, ...]
     default_roi: tuple[float, ...] | None = None
+    rotation_stage: RotationStageInfo | None = None
 
     @property
     def class_names(self) -> list[str]:
@@ -318,6 +331,14 @@ class ModelInfo:
             default_roi=None
             if data.get("default_roi") is None
             else tuple(float(v) for v in data["default_roi"]),
+            rotation_stage=None
+            if data.get("rotation_stage") is None
+            else RotationStageInfo(
+                str(data["rotation_stage"]["version"]),
+                int(data["rotation_stage"]["grid_size"]),
+                int(data["rotation_stage"]["crop_points"]),
+                int(data["rotation_stage"]["hypotheses"]),
+            ),
         )
 
     @classmethod
@@ -341,6 +362,14 @@ class ModelInfo:
                 msg.default_roi.max.z,
             )
             if msg.HasField("default_roi")
+            else None,
+            rotation_stage=RotationStageInfo(
+                msg.rotation_stage.version,
+                int(msg.rotation_stage.grid_size),
+                int(msg.rotation_stage.crop_points),
+                int(msg.rotation_stage.hypotheses),
+            )
+            if msg.HasField("rotation_stage")
             else None,
         )
 

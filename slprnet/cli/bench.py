@@ -19,11 +19,16 @@ for what a robot's pick request asks (the next few parts, the search stopping on
 request at a time, whose requests after the first start from the poses of the last answer (the latency
 runs then report the share of detections tracked).
 Errors are counted, never hidden; ``--json`` prints every figure for scripts.
+
+It is a client of the service like any other, built on the SDK (:mod:`slprnet_client`, ``clients/``): its
+request options are the SDK's :class:`~slprnet_client.options.EstimateOptions`, each flag forwarded by
+the option's name (``--max-instances`` is ``max_instances``; ``--no-icp`` is ``icp``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import threading
 import time
@@ -39,12 +44,15 @@ WIDTH, HEIGHT = 640, 480
 FX = FY = 554.0  # ~60 degrees horizontal field of view
 CX, CY = 319.5, 239.5
 DEPTH_SCALE = 0.0001
+INTRINSICS = {"fx": FX, "fy": FY, "cx": CX, "cy": CY, "width": WIDTH, "height": HEIGHT}
 
 
 def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--http", default="http://127.0.0.1:8000", help="HTTP base URL (default %(default)s)")
     parser.add_argument(
-        "--grpc", default="127.0.0.1:50051", help="gRPC target host:port (default %(default)s)"
+        "--grpc",
+        default="127.0.0.1:50051",
+        help="gRPC target host:port or grpc://host:port (default %(default)s)",
     )
     parser.add_argument("--api-key", default=None, help="API key, when the server requires one")
     parser.add_argument("--objects", type=int, default=20, help="parts in the bin (default %(default)s)")
@@ -143,98 +151,80 @@ def _png(depth: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _options(args: argparse.Namespace) -> Any:
+    """The requests' :class:`~slprnet_client.options.EstimateOptions`: every flag named as an option.
+
+    Raises:
+        CliError: a malformed option (the message names its flag).
+    """
+    from slprnet_client import EstimateOptions
+
+    names = {f.name for f in dataclasses.fields(EstimateOptions)}
+    values = {k: v for k, v in vars(args).items() if k in names and v is not None}
+    values["icp"] = not args.no_icp
+    try:
+        return EstimateOptions(**values)
+    except ValueError as exc:  # its message begins with the option's name
+        name = str(exc).split(" ", 1)[0]
+        raise CliError(f"--{name.replace('_', '-')}: {exc}" if name in names else str(exc)) from None
+
+
 class _Clients:
-    """HTTP and gRPC callers of one depth frame; each call returns (ok, milliseconds, detections)."""
+    """HTTP and gRPC callers of one depth frame, through the SDK (no retries: errors are counted); each
+    call returns (ok, milliseconds, detections)."""
 
-    def __init__(self, args: argparse.Namespace, png: bytes) -> None:
-        import grpc
-        import httpx
+    def __init__(self, args: argparse.Namespace, png: bytes, options: Any) -> None:
+        from slprnet_client import PoseClient
 
-        from service.grpc_api.generated import pose_estimation_pb2 as pb
-        from service.grpc_api.generated import pose_estimation_pb2_grpc as pb_grpc
-
-        self.pb = pb
-        self.http_url = args.http.rstrip("/")
-        self.headers = {"content-type": "image/png"}
-        self.metadata: list[tuple[str, str]] = []
-        if args.api_key:
-            self.headers["X-API-Key"] = args.api_key
-            self.metadata.append(("x-api-key", args.api_key))
-        self.params = {
-            "fx": FX,
-            "fy": FY,
-            "cx": CX,
-            "cy": CY,
-            "depth_scale": DEPTH_SCALE,
-            "icp": not args.no_icp,
-        }
-        options = pb.EstimateOptions(icp=not args.no_icp, stop_early=args.stop_early)
-        if args.max_instances is not None:
-            self.params["max_instances"] = args.max_instances
-            options.max_instances = args.max_instances
-        if args.min_score is not None:
-            self.params["min_score"] = args.min_score
-            options.min_score = args.min_score
-        if args.stop_early:
-            self.params["stop_early"] = True
-        if args.track_id is not None:
-            self.params["track_id"] = args.track_id
-            options.track_id = args.track_id
-        if args.passes is not None:
-            self.params["passes"] = args.passes
-            options.passes = args.passes
+        self.args = args
         self.png = png
-        self.httpx = httpx
+        self.options = options
         self.local = threading.local()
+        self.lock = threading.Lock()
         # The server's own per-stage timings of each answered HTTP request (list.append is atomic).
         self.stages: list[dict[str, float]] = []
         # Per answered single request: (detections tracked, detections).
         self.tracked: list[tuple[int, int]] = []
-        limits = [("grpc.max_receive_message_length", 64 << 20), ("grpc.max_send_message_length", 64 << 20)]
-        self.channel = grpc.insecure_channel(args.grpc, options=limits)
-        self.stub = pb_grpc.PoseEstimationStub(self.channel)
-        self.grpc = grpc
-        k = pb.Intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, width=WIDTH, height=HEIGHT)
-        self.request = pb.EstimatePosesRequest(
-            depth=pb.DepthImage(
-                data=png, encoding=pb.DEPTH_ENCODING_PNG, intrinsics=k, depth_scale=DEPTH_SCALE
-            ),
-            options=options,
-        )
+        target = args.grpc if "://" in args.grpc else f"grpc://{args.grpc}"
+        self.grpc = PoseClient(target, api_key=args.api_key, timeout=120, retries=0)
+        self.clients = [self.grpc]
 
     def _http_client(self) -> Any:
         client = getattr(self.local, "client", None)
         if client is None:
-            client = self.local.client = self.httpx.Client(timeout=120)
+            from slprnet_client import PoseClient
+
+            client = self.local.client = PoseClient(
+                self.args.http, api_key=self.args.api_key, timeout=120, retries=0
+            )
+            with self.lock:
+                self.clients.append(client)
         return client
 
-    def http(self) -> tuple[bool, float, int]:
+    def _call(self, client: Any, stages: bool) -> tuple[bool, float, int]:
+        from slprnet_client import PoseServiceError
+
         start = time.perf_counter()
         try:
-            r = self._http_client().post(
-                f"{self.http_url}/v1/poses/depth", content=self.png, headers=self.headers, params=self.params
-            )
-            ok = r.status_code == 200
-            body = r.json() if ok else {}
-            found = body.get("detections", [])
-            n = len(found)
-            if ok and isinstance(body.get("timing_ms"), dict):
-                self.stages.append(body["timing_ms"])
-            if ok:
-                self.tracked.append((sum(bool(d.get("tracked")) for d in found), n))
-        except self.httpx.HTTPError:
-            ok, n = False, 0
-        return ok, (time.perf_counter() - start) * 1000.0, n
+            result = client.estimate_depth(self.png, INTRINSICS, DEPTH_SCALE, self.options)
+        except PoseServiceError:
+            return False, (time.perf_counter() - start) * 1000.0, 0
+        ms = (time.perf_counter() - start) * 1000.0
+        found = result.detections
+        if stages:
+            self.stages.append(dict(result.timing_ms))
+        self.tracked.append((sum(d.tracked for d in found), len(found)))
+        return True, ms, len(found)
+
+    def http(self) -> tuple[bool, float, int]:
+        return self._call(self._http_client(), stages=True)
 
     def grpc_unary(self) -> tuple[bool, float, int]:
-        start = time.perf_counter()
-        try:
-            reply = self.stub.EstimatePoses(self.request, metadata=self.metadata, timeout=120)
-            ok, n = True, len(reply.detections)
-            self.tracked.append((sum(d.tracked for d in reply.detections), n))
-        except self.grpc.RpcError:
-            ok, n = False, 0
-        return ok, (time.perf_counter() - start) * 1000.0, n
+        return self._call(self.grpc, stages=False)
+
+    def close(self) -> None:
+        for client in self.clients:
+            client.close()
 
 
 def _tracked_fraction(counts: list[tuple[int, int]]) -> float | None:
@@ -289,6 +279,8 @@ def _throughput(call: Any, clients: int, n_per_client: int) -> dict[str, Any]:
 
 
 def _stream(c: _Clients, fps: float, seconds: float, track: bool | None) -> dict[str, Any]:
+    from slprnet_client import PoseServiceError
+
     n_frames = max(1, int(fps * seconds))
     period = 1.0 / fps
 
@@ -300,30 +292,26 @@ def _stream(c: _Clients, fps: float, seconds: float, track: bool | None) -> dict
             delay = start + i * period - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
-            req = c.pb.EstimatePosesRequest()
-            req.CopyFrom(c.request)
-            req.frame_id = "bench"
-            req.options.ClearField("track_id")  # a stream tracks by frame_id (--track-id is for requests)
-            if track is not None:
-                req.options.track = track
             sent[i] = time.perf_counter()
-            yield req
+            yield ("bench", c.png)
 
+    # A stream tracks by frame_id (--track-id is for single requests).
+    options = dataclasses.replace(c.options, track_id=None, track=track)
     answered = errors = detections = tracked = 0
     ages: list[float] = []  # seconds from sending an answered frame to its reply
     last = None
     start = time.perf_counter()
     try:
-        for reply in c.stub.StreamPoses(frames(), metadata=c.metadata, timeout=seconds + 120):
+        for reply in c.grpc.stream(frames(), options, intrinsics=INTRINSICS, depth_scale=DEPTH_SCALE):
             last = reply
-            if reply.WhichOneof("outcome") == "result":
+            if reply.result is not None:
                 answered += 1
                 ages.append(time.perf_counter() - sent[reply.frame_index])
                 detections += len(reply.result.detections)
                 tracked += sum(d.tracked for d in reply.result.detections)
             else:
                 errors += 1
-    except c.grpc.RpcError:
+    except PoseServiceError:
         errors += 1
     wall = time.perf_counter() - start
     return {
@@ -345,9 +333,9 @@ def _stream(c: _Clients, fps: float, seconds: float, track: bool | None) -> dict
 
 def _bench(args: argparse.Namespace) -> int:
     try:
-        import httpx
+        from slprnet_client import PoseClient, PoseServiceError
     except ImportError:
-        raise CliError("slprnet bench needs httpx (pip install 'slprnet[dev]')") from None
+        raise CliError("slprnet bench needs the SDK (pip install -e ./clients)") from None
     if args.requests < 1 or args.concurrency < 1 or args.stream_fps <= 0 or args.stream_seconds <= 0:
         raise CliError("--requests, --concurrency, --stream-fps and --stream-seconds must be positive")
     if args.max_instances is not None and args.max_instances < 1:
@@ -356,28 +344,24 @@ def _bench(args: argparse.Namespace) -> int:
         raise CliError("--stop-early needs --max-instances: the count of parts to stop at")
     if args.passes is not None and not 1 <= args.passes <= MAX_PASSES:
         raise CliError(f"--passes must lie in 1..{MAX_PASSES}, got {args.passes}")
-    if args.track_id is not None:
-        from service.core.tracks import check_track_id
-
-        try:
-            check_track_id(args.track_id)
-        except ValueError as exc:
-            raise CliError(f"--track-id: {exc}") from None
-    headers = {"X-API-Key": args.api_key} if args.api_key else {}
+    options = _options(args)
     try:
-        r = httpx.get(f"{args.http.rstrip('/')}/v1/models", headers=headers, timeout=10)
-    except httpx.HTTPError as exc:
-        raise CliError(f"cannot reach the service at {args.http}: {exc}") from None
-    if r.status_code != 200:
-        raise CliError(f"GET /v1/models answered {r.status_code}: {r.text[:300]}")
-    model = r.json()
-    classes = [c["name"] for c in model["classes"]]
+        with PoseClient(args.http, api_key=args.api_key, timeout=10, retries=0) as probe:
+            info = probe.model_info()
+    except ValueError as exc:
+        raise CliError(f"--http: {exc}") from None
+    except PoseServiceError as exc:
+        if exc.status is None:
+            raise CliError(f"cannot reach the service at {args.http}: {exc.detail}") from None
+        raise CliError(f"GET /v1/models answered {exc.status}: {exc.detail[:300]}") from None
+    model = {"name": info.name, "version": info.version}
+    classes = info.class_names
     depth, n_parts = _frame(classes, args.objects, args.seed)
     png = _png(depth)
-    clients = _Clients(args, png)
+    clients = _Clients(args, png, options)
     try:
         results: dict[str, Any] = {
-            "model": {"name": model["name"], "version": model["version"]},
+            "model": model,
             "frame": {
                 "width": WIDTH,
                 "height": HEIGHT,
@@ -417,7 +401,7 @@ def _bench(args: argparse.Namespace) -> int:
             clients, args.stream_fps, args.stream_seconds, False if args.no_stream_tracking else None
         )
     finally:
-        clients.channel.close()
+        clients.close()
     if args.json:
         print(json.dumps(results, indent=2))
         return 0
