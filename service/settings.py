@@ -69,7 +69,7 @@ class Settings(BaseSettings):
             requests estimated at once (default: ``processes``, so 1 in one process). A further frame only
             starts while a worker is idle and replies keep the frames' order, so a stream uses the
             workers other clients leave idle; each frame then has fewer cores, so it comes back later
-            but more frames come back per second (``benchmarks/service/README.md``).
+            but more frames come back per second (``benchmarks/RESULTS.md``).
         stream_tracking: a camera stream's frame starts from the poses of the stream's last answer of the
             same ``frame_id``: each part is refined where it was and searched only when the depth no longer
             confirms it there, or it is new, or after the frames ``PostprocessConfig.track_max_frames`` /
@@ -98,7 +98,7 @@ class Settings(BaseSettings):
             least this fraction of the best class's (0 refines every class searched: slower).
         pose_alternative_skip_fraction: do not search an instance's alternative classes when the search
             as its network class confirms at least this share of the fit's visible side (0: always search
-            them; 0.8 saved 7 % of the time of a mixed bin at the same AP, ``benchmarks/model/README.md``).
+            them; 0.8 saves a few per cent of a mixed bin's time, ``docs/tuning.md``).
         pose_passes: resamplings of each cloud the network votes on (more votes per part; 1 is fastest).
         pose_track_distance_factors: the ICP stages (correspondence distance x diameter, a JSON list in
             the environment: ``SLPRNET_POSE_TRACK_DISTANCE_FACTORS='[0.2, 0.1, 0.05]'``) that refine a
@@ -110,6 +110,12 @@ class Settings(BaseSettings):
             of its searched score in the new frame is kept without ICP (:attr:`PostprocessConfig.
             track_verify_ratio <slprnet.pipeline.types.PostprocessConfig.track_verify_ratio>`; 0 refines
             every tracked part).
+        pose_rotation_stage: use the model's rotation stage (``slprnet_rotation.onnx`` beside the model)
+            when it has one: the pose search starts from its hypotheses; false searches uniform starts.
+        pose_hypotheses: rotation-stage hypotheses per part and class (:attr:`PostprocessConfig.hypotheses
+            <slprnet.pipeline.types.PostprocessConfig.hypotheses>`).
+        pose_fallback_score: a part whose best pose from the hypotheses scores below this is searched
+            again from ``pose_search_starts`` uniform starts (0: never).
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
             model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
             ``none``, or six comma-separated numbers ``xmin,ymin,zmin,xmax,ymax,zmax`` (camera frame,
@@ -157,6 +163,9 @@ class Settings(BaseSettings):
         default=IcpConfig().track_distance_factors, min_length=1, max_length=8
     )
     pose_track_verify_ratio: float = Field(default=PostprocessConfig().track_verify_ratio, ge=0.0, le=1.0)
+    pose_rotation_stage: bool = True
+    pose_hypotheses: int = Field(default=PostprocessConfig().hypotheses, ge=1, le=64)
+    pose_fallback_score: float = Field(default=PostprocessConfig().fallback_score, ge=0.0, le=1.0)
     default_roi: str = "model"
 
     @field_validator("processes")

@@ -1,29 +1,31 @@
 #!/usr/bin/env bash
-# The recipe of the shipped model from nothing, end to end: data generation, three training stages, ONNX
-# export with parity check, evaluation on the held-out hard test splits, and the model card. Every figure
-# of the model card and of benchmarks/model/README.md comes from this script. Besides the ONNX graph and
-# its card it writes model_export/artifacts/slprnet.pt, the same weights without training state, so a
-# later recipe can fine-tune the shipped model (`slprnet train --init model_export/artifacts/slprnet.pt`).
+# The recipe of the shipped model: data generation, the first stage (SLPRNet, sampler fused in), the
+# rotation stage on the first stage's own segments, ONNX export of both with parity checks, evaluation on
+# the held-out hard test splits, and the one model card describing both. Every figure of the card comes
+# from this script.
 #
-#   pose    the pose network from scratch behind random sampling, on clouds cropped to the bin's cavity
-#           (a step behind RS costs ~1/5 of one behind the learned sampler, whose encoder and matching see
-#           all N points): configs/shipped-v5-pose.json
-#   join    that pose network with a fresh learned sampler in front, trained together (Eq. 11), so the
-#           sampler learns the cropped clouds: configs/shipped-v5-join.json
-#   frozen  the pose network alone behind that sampler, frozen (train.freeze_sampler): it learns on the
-#           points it will be fed at inference: configs/shipped-v5.json
+# The default steps keep the shipped first stage (model_export/artifacts/slprnet.pt, v0.6 weights) and
+# train the rotation stage behind it, about 1.5 h on the 2-core machine:
 #
-# Not in the default steps: `cycle`, a second and lower cosine cycle behind the frozen sampler from the
-# frozen stage's end (configs/shipped-v6.json; STEPS=cycle, then RUN=runs/shipped-v6 STEPS="export eval").
-# Measured on 2026-12-18 against v0.6.0 on the same bins: AP 0.770 / 0.674 (single / mixed) vs 0.783 /
-# 0.697, so it is not shipped (benchmarks/model/README.md).
+#   data            the hard-preset bins (train 300 mixed + 300 single, val 30 mixed, test 50 single + 30 mixed)
+#   crops           per-instance crops of the training and validation bins: true segments and the first
+#                   stage's own predicted ones (slprnet rotation crops)
+#   rotation        the rotation stage on those crops: configs/rotation-stage.json (slprnet rotation train)
+#   export          the first stage again under this VERSION (same weights, parity-checked) and the rotation
+#                   stage beside it (parity-checked); both written only once their check passed
+#   eval            Siléane AP of the served pipeline on both test splits, the rotation-stage error per
+#                   class, and the card (model_export/artifacts/slprnet.card.json)
 #
-#   bash benchmarks/model/ship_model.sh            # all steps
-#   STEPS="export eval" bash benchmarks/model/ship_model.sh   # some steps (data/runs already there)
+# The first stage from nothing (2 h 15 min more) takes the steps `pose join frozen` before `crops`:
+#   pose    the pose network behind random sampling, on clouds cropped to the bin's cavity: configs/shipped-v5-pose.json
+#   join    with a fresh learned sampler in front, trained together (Eq. 11): configs/shipped-v5-join.json
+#   frozen  the pose network alone behind that sampler, frozen: configs/shipped-v5.json
+#   STEPS="data pose join frozen crops rotation export eval" FIRST=runs/shipped-v5/checkpoints/last.pt bash benchmarks/model/ship_model.sh
 #
-# Every training stage resumes: rerun the same stage with RESUME=1 after an interruption. v0.1-v0.4 came
-# from longer chains that started on uncropped clouds (configs/shipped-v1 ... shipped-v4); their script is
-# in git history: `git show 5a8d16a:benchmarks/model/ship_model.sh`.
+#   bash benchmarks/model/ship_model.sh                      # the default steps
+#   STEPS="export eval" bash benchmarks/model/ship_model.sh  # some steps (data and runs already there)
+#
+# Every training stage resumes: rerun the same step with RESUME=1 after an interruption.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SLPRNET=${SLPRNET:-.venv/bin/slprnet}
@@ -34,16 +36,21 @@ JOIN_RUN=${JOIN_RUN:-runs/shipped-v5-join}
 JOIN_CONFIG=${JOIN_CONFIG:-configs/shipped-v5-join.json}
 RUN=${RUN:-runs/shipped-v5}
 CONFIG=${CONFIG:-configs/shipped-v5.json}
-CYCLE_RUN=${CYCLE_RUN:-runs/shipped-v6}
-CYCLE_CONFIG=${CYCLE_CONFIG:-configs/shipped-v6.json}
-VERSION=${VERSION:-0.6.2}
-STEPS=${STEPS:-"data pose join frozen export eval"}
+VERSION=${VERSION:-0.7.0}
+STEPS=${STEPS:-"data crops rotation export eval"}
 ART=model_export/artifacts
+# The first stage's weights: the shipped ones unless the recipe trains them (FIRST=$RUN/checkpoints/last.pt).
+FIRST=${FIRST:-$ART/slprnet.pt}
+STAGE_RUN=${STAGE_RUN:-runs/rotation/stage}
+STAGE_CONFIG=${STAGE_CONFIG:-configs/rotation-stage.json}
+CROPS=${CROPS:-runs/rotation}
+# The first stage's graph the crops are cut with: the shipped one, or the one this recipe trained.
+FIRST_ONNX=${FIRST_ONNX:-$ART/slprnet.onnx}
 # Parity tolerance of the continuous outputs (relative to their largest value). The rotation output is
 # Gram-Schmidt of the 6-D head output, which amplifies float32 rounding where the first column is short:
 # v0.4's worst entry differs by 3.0e-4 (0.02 degrees), its instance poses by 8e-6 (R) and 2e-7 m (t).
 RTOL=${RTOL:-5e-4}
-REPORTS=benchmarks/model/reports
+REPORTS=${REPORTS:-benchmarks/out/model}
 
 has() { [[ " $STEPS " == *" $1 "* ]]; }
 train() {
@@ -80,18 +87,46 @@ if has frozen; then
   if [[ -n "${FROZEN_STOP_AFTER:-}" ]]; then stop=(--stop-after "$FROZEN_STOP_AFTER"); fi
   train "$RUN" --config "$CONFIG" --init "$JOIN_RUN/checkpoints/last.pt" "${stop[@]}"
 fi
-if has cycle; then
-  train "$CYCLE_RUN" --config "$CYCLE_CONFIG" --init "$RUN/checkpoints/last.pt"
-fi
-
-if has export; then
-  "$SLPRNET" export --checkpoint "$RUN/checkpoints/last.pt" --out "$ART/slprnet.onnx" --version "$VERSION" \
+if has frozen && [[ "$FIRST" == "$ART/slprnet.pt" ]]; then
+  # The crops must come from the first stage that ships: export the new one before cutting them.
+  FIRST="$RUN/checkpoints/last.pt"
+  FIRST_ONNX="$RUN/slprnet.onnx"
+  "$SLPRNET" export --checkpoint "$FIRST" --out "$FIRST_ONNX" --version "$VERSION" \
     --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL"
 fi
 
+if has crops; then
+  mkdir -p "$CROPS"
+  "$SLPRNET" rotation crops --data data/train_mixed --data data/train_single --model "$FIRST_ONNX" \
+    --out "$CROPS/crops_train.npz" --threads 2 > "$CROPS/crops_train.json"
+  "$SLPRNET" rotation crops --data data/val_mixed --model "$FIRST_ONNX" --out "$CROPS/crops_val.npz" \
+    --threads 2 > "$CROPS/crops_val.json"
+fi
+
+if has rotation; then
+  if [[ -n "${RESUME:-}" ]]; then
+    stage=(--resume)
+  else
+    stage=(--config "$STAGE_CONFIG")
+  fi
+  "$SLPRNET" rotation train --train "$CROPS/crops_train.npz" --val "$CROPS/crops_val.npz" --out "$STAGE_RUN" \
+    --threads 2 "${stage[@]}" > "$STAGE_RUN.summary.json"
+fi
+
+if has export; then
+  # Export to a staging folder first: the shipped files are replaced only once both checks passed.
+  STAGING=runs/export-staging
+  rm -rf "$STAGING" && mkdir -p "$STAGING"
+  "$SLPRNET" export --checkpoint "$FIRST" --out "$STAGING/slprnet.onnx" --version "$VERSION" \
+    --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL" \
+    --weights-out "$STAGING/slprnet.pt"
+  "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$STAGING/slprnet.onnx" \
+    --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite > "$STAGING/rotation_export.json"
+  cp "$STAGING/slprnet.onnx" "$STAGING/slprnet_rotation.onnx" "$STAGING/slprnet.pt" "$ART/"
+fi
+
 if has eval; then
-  # Every bin of each split (50 single-class, 30 mixed) unless LIMIT says fewer; up to v0.6.1 the figures
-  # were of the first 20 bins (LIMIT=20 reproduces them).
+  # Every bin of each split (50 single-class, 30 mixed) unless LIMIT says fewer.
   for split in test_single test_mixed; do
     "$SLPRNET" eval --model "$ART/slprnet.onnx" --data "data/$split" --out "$REPORTS/slprnet_$split" \
       --threads 2 --limit "${LIMIT:-50}"
@@ -100,9 +135,19 @@ if has eval; then
   # one-object setting, and what passing `classes` buys an integrator.
   "$SLPRNET" eval --model "$ART/slprnet.onnx" --data data/test_single --out "$REPORTS/slprnet_test_single_known" \
     --threads 2 --limit "${LIMIT:-50}" --known-classes
-  # The card carries the metrics of the single-class hard split (Siléane style, one object per bin).
-  "$SLPRNET" export --checkpoint "$RUN/checkpoints/last.pt" --out "$ART/slprnet.onnx" --version "$VERSION" \
+  .venv/bin/python benchmarks/model/rotation_stage.py --model "$ART/slprnet.onnx" --data data/test_single \
+    --data data/test_mixed --out "$REPORTS/rotation_stage/report.json" > /dev/null
+  # The card: the first stage's sections with the single-class split's metrics (Siléane style, one object
+  # per bin), then the rotation stage's section with its error per class and both splits' AP.
+  summary=()
+  if [[ -f "$RUN.summary.json" && "$FIRST" == "$RUN/checkpoints/last.pt" ]]; then summary=(--train-summary "$RUN.summary.json"); fi
+  "$SLPRNET" export --checkpoint "$FIRST" --out "$ART/slprnet.onnx" --version "$VERSION" \
     --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL" \
-    --train-summary "$RUN.summary.json" --eval-report "$REPORTS/slprnet_test_single/report.json" \
-    --weights-out "$ART/slprnet.pt"
+    --eval-report "$REPORTS/slprnet_test_single/report.json" "${summary[@]}" --weights-out "$ART/slprnet.pt"
+  "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$ART/slprnet.onnx" \
+    --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite \
+    --train-summary "$STAGE_RUN.summary.json" --crops-summary "$CROPS/crops_train.json" \
+    --stage-report "$REPORTS/rotation_stage/report.json" \
+    --eval-report "$REPORTS/slprnet_test_single/report.json" --eval-report "$REPORTS/slprnet_test_mixed/report.json" \
+    > /dev/null
 fi

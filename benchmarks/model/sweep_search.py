@@ -1,13 +1,14 @@
 """Pose-search settings side by side on the same bins: ``python benchmarks/model/sweep_search.py VARIANTS``.
 
 ``VARIANTS`` is a JSON object ``{"name": {field: value, ...}, ...}`` of ``IcpConfig`` and
-``PostprocessConfig`` fields; ``passes`` defaults to 1 here (the cheap setting tuning runs use). Each
-variant runs the shipped ONNX model through ``slprnet.evaluation.runner.evaluate`` on the first
+``PostprocessConfig`` fields (and ``"rotation_stage": false`` to ignore the model's rotation stage);
+``passes`` defaults to 1 here (the cheap setting tuning runs use). Each variant runs the shipped ONNX
+model through ``slprnet.evaluation.runner.evaluate`` on the first
 ``--scenes`` bins of ``--data`` and prints one line (mean AP, AP per object, seconds per bin);
 ``--out FILE`` also writes them as JSON. At 10 bins, differences below ~0.03 are noise (Open3D's ICP is
 not bit-reproducible across runs).
 
-Example (the search_iterations measurement in ``slprnet/pipeline/types.py``)::
+Example (the search_iterations measurement in ``docs/tuning.md``)::
 
     python benchmarks/model/sweep_search.py '{"it15": {"search_iterations": 15}, "it100": {}}'
 """
@@ -43,13 +44,14 @@ def main() -> None:
     rows = []
     for name, fields in variants.items():
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
+        stage = bool(values.pop("rotation_stage", True))
         post = {k: values.pop(k) for k in list(values) if k in PostprocessConfig.__dataclass_fields__}
         post.setdefault("passes", 1)
         try:
             config = PostprocessConfig(**post, icp=IcpConfig(**values))
         except (TypeError, ValueError) as exc:
             sys.exit(f"variant {name!r}: {exc}")
-        estimator = load_estimator(args.model, threads=args.threads, config=config)
+        estimator = load_estimator(args.model, threads=args.threads, config=config, rotation_stage=stage)
         start = time.perf_counter()
         report = evaluate(SlprnetDetector(estimator), dataset, limit=args.scenes)
         row = {
@@ -58,12 +60,16 @@ def main() -> None:
             "mean_ap": round(report["mean_ap"], 4),
             "ap": {k: round(v["ap"], 3) for k, v in report["objects"].items()},
             "seconds_per_scene": round((time.perf_counter() - start) / report["scenes"], 2),
+            "median_seconds_per_scene": round(report["seconds_per_scene"], 2),
         }
         rows.append(row)
         print(
-            f"{name:14s} AP {row['mean_ap']:.3f}  {row['ap']}  {row['seconds_per_scene']} s/bin", flush=True
+            f"{name:14s} AP {row['mean_ap']:.3f}  {row['ap']}  {row['seconds_per_scene']} s/bin "
+            f"(median {row['median_seconds_per_scene']})",
+            flush=True,
         )
     if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"command": " ".join(sys.argv), "rows": rows}, indent=2) + "\n")
 
 

@@ -2,12 +2,19 @@
 # `slprnet bench` against a fresh `slprnet serve` per pose profile, one after the other on the same machine,
 # so the profiles' figures are side by side:
 #
-#   default  the shipped settings: pose search on, 3 passes
-#   fast     the network-pose path: SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1
-#   pick     the shipped settings, each request a robot's pick request: the next part scoring >= 0.5,
-#            the search stopping once it has it (--max-instances 1 --min-score 0.5 --stop-early)
+#   default      the shipped settings: the rotation stage's hypotheses, the uniform search as the fallback
+#                of a part they leave scoring low, 3 passes
+#   hypotheses   the rotation stage's hypotheses alone: SLPRNET_POSE_FALLBACK_SCORE=0
+#   search       the uniform 73-start search of every part (v0.6): SLPRNET_POSE_ROTATION_STAGE=false
+#   fast         the network-pose path: SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_ROTATION_STAGE=false
+#                SLPRNET_POSE_PASSES=1
+#   pick, pick_hypotheses, pick_search
+#                those settings, each request a robot's pick request: the next part scoring >= 0.5, the
+#                search stopping once it has it (--max-instances 1 --min-score 0.5 --stop-early)
 #
 #   bash benchmarks/service/bench_profiles.sh [OUT_PREFIX]   # writes OUT_PREFIX_{default,fast,pick}.json
+#
+# OUT_PREFIX defaults to benchmarks/out/service/bench (ignored by git).
 #
 # REQUESTS (default 2; a default-profile request takes ~25 s here) and STREAM_SECONDS (15) size the runs;
 # PROFILES ("default fast") picks profiles; BENCH_ARGS adds `slprnet bench` options to every profile (e.g.
@@ -15,10 +22,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 SLPRNET=${SLPRNET:-.venv/bin/slprnet}
-PREFIX=${1:-benchmarks/service/bench}
+PREFIX=${1:-benchmarks/out/service/bench}
 REQUESTS=${REQUESTS:-2}
 STREAM_SECONDS=${STREAM_SECONDS:-15}
-PROFILES=${PROFILES:-"default fast pick"}
+PROFILES=${PROFILES:-"default hypotheses search pick pick_hypotheses pick_search"}
 BENCH_ARGS=${BENCH_ARGS:-}
 HTTP_PORT=${HTTP_PORT:-18000}
 GRPC_PORT=${GRPC_PORT:-15051}
@@ -40,6 +47,7 @@ bench_profile() {
     fi
     sleep 1
   done
+  mkdir -p "$(dirname "$PREFIX")"
   local tmp="$PREFIX.$name.partial"
   # $bench_args and $BENCH_ARGS are split into words on purpose: they hold several options.
   # shellcheck disable=SC2086
@@ -57,13 +65,18 @@ bench_profile() {
   echo "wrote ${PREFIX}_$name.json"
 }
 
+PICK="--max-instances 1 --min-score 0.5 --stop-early"
 for profile in $PROFILES; do
   case $profile in
     default) bench_profile default "" ;;
-    fast) bench_profile fast "" SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_PASSES=1 ;;
-    pick) bench_profile pick "--max-instances 1 --min-score 0.5 --stop-early" ;;
+    hypotheses) bench_profile hypotheses "" SLPRNET_POSE_FALLBACK_SCORE=0 ;;
+    search) bench_profile search "" SLPRNET_POSE_ROTATION_STAGE=false ;;
+    fast) bench_profile fast "" SLPRNET_POSE_SEARCH_STARTS=0 SLPRNET_POSE_ROTATION_STAGE=false SLPRNET_POSE_PASSES=1 ;;
+    pick) bench_profile pick "$PICK" ;;
+    pick_hypotheses) bench_profile pick_hypotheses "$PICK" SLPRNET_POSE_FALLBACK_SCORE=0 ;;
+    pick_search) bench_profile pick_search "$PICK" SLPRNET_POSE_ROTATION_STAGE=false ;;
     *)
-      echo "unknown profile $profile (default, fast, pick)" >&2
+      echo "unknown profile $profile (default, hypotheses, search, fast, pick, pick_hypotheses, pick_search)" >&2
       exit 2
       ;;
   esac

@@ -4,7 +4,7 @@ All pre- and post-processing (validation, cleaning, ROI, resampling, depth back-
 ICP) is :class:`slprnet.pipeline.estimator.PoseEstimator`'s; this module adds what serving needs around it:
 
 - loading: the ONNX model, its metadata and the catalog objects of its classes, created once, with
-  explicit onnxruntime thread counts (:class:`~service.settings.Settings`);
+  explicit onnxruntime thread counts (:class:`~service.settings.Settings`), by :mod:`service.core.model`;
 - warm-up: one full estimate (ICP on) on a synthetic cloud before the engine reports ready, so the first
   client does not pay for lazy initialisation (allocator growth, surface sampling of every class);
 - estimator processes (``processes > 1``, :mod:`service.core.processes`): the estimates run in worker
@@ -41,15 +41,17 @@ import numpy as np
 
 from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
 from service.core.metrics import ServiceMetrics
+from service.core.model import ModelUnavailable as ModelUnavailable  # re-exported, as is warmup_cloud
+from service.core.model import build_estimator, warm_up_estimator
+from service.core.model import warmup_cloud as warmup_cloud
 from service.core.tracks import TrackStore, check_track_id
 from service.settings import Settings
+from slprnet.geometry.camera import CameraIntrinsics
 from slprnet.pipeline.estimator import (
     EstimateOptions,
     EstimateResult,
-    IcpConfig,
     ModelInfo,
     PoseEstimator,
-    PostprocessConfig,
 )
 
 if TYPE_CHECKING:
@@ -61,13 +63,15 @@ STAGES = ("decode", "queue", "preprocess", "inference", "postprocess", "icp")
 _PROCESSES_LOST = "an estimator process died; the service must be restarted"
 
 
-class ModelUnavailable(Exception):
-    """The model cannot be served (missing, corrupt, unknown classes, failed warm-up); says why."""
-
-
 @dataclass(frozen=True)
 class Intrinsics:
-    """Pinhole intrinsics of a depth image (pixels); ``width`` / ``height`` 0 = not stated by the client."""
+    """The pinhole intrinsics a depth request states (pixels), as received, before its image is decoded;
+    ``width`` / ``height`` 0 = not stated by the client.
+
+    A transport record, not a second camera type: the estimate makes the one camera of it,
+    :class:`~slprnet.geometry.camera.CameraIntrinsics`, with the decoded image's size (:meth:`camera`), so
+    its checks surface as :class:`~service.core.errors.InvalidInput` like every other pipeline error.
+    """
 
     fx: float
     fy: float
@@ -76,120 +80,14 @@ class Intrinsics:
     width: int = 0
     height: int = 0
 
+    def camera(self, depth: np.ndarray) -> CameraIntrinsics:
+        """The camera of the decoded ``(H, W)`` ``depth`` (whose size decoding has checked against the
+        stated one).
 
-def warmup_cloud(diameters: list[float], n_points: int, seed: int = 0) -> np.ndarray:
-    """A synthetic bin view for warm-up: a floor 1 m away with one sphere per class resting on it.
-
-    Returns:
-        (2 * n_points, 3) float32 camera-frame points.
-    """
-    rng = np.random.default_rng(seed)
-    n_floor = n_points
-    floor = np.column_stack([rng.uniform(-0.2, 0.2, (n_floor, 2)), np.full(n_floor, 1.0)])
-    parts = [floor]
-    per = max(1, n_points // max(1, len(diameters)))
-    xs = np.linspace(-0.1, 0.1, len(diameters)) if len(diameters) > 1 else np.zeros(len(diameters))
-    for x, diameter in zip(xs, diameters, strict=True):
-        r = diameter / 2
-        direction = rng.normal(size=(per, 3))
-        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-        direction[:, 2] = -np.abs(direction[:, 2])  # the camera-facing half
-        parts.append(np.array([x, 0.0, 1.0 - r]) + r * direction)
-    return np.concatenate(parts).astype(np.float32)
-
-
-def build_estimator(settings: Settings, quiet: bool = False) -> tuple[PoseEstimator, Path]:
-    """The estimator ``settings`` describe: the ONNX model at ``settings.model_path`` with explicit
-    onnxruntime thread counts, and the catalog objects of its classes; also where the model came from.
-
-    Args:
-        settings: the model path, thread counts and pose-search settings.
-        quiet: do not log the model loaded (an estimator process, whose server already did).
-
-    Raises:
-        ModelUnavailable: the file is missing or not a usable SLPRNet ONNX model, or a class of the model
-            is not in the object catalog.
-    """
-    from slprnet.objects.catalog import load_catalog
-    from slprnet.pipeline.onnx_runner import ModelLoadError, OnnxRunner
-
-    path = Path(settings.model_path)
-    try:
-        runner = OnnxRunner(path, settings.intra_op_threads, settings.inter_op_threads)
-        info = runner.model_info()
-    except FileNotFoundError:
-        raise ModelUnavailable(
-            f"model file not found: {path} (set SLPRNET_MODEL_PATH or pass --model)"
-        ) from None
-    except ModelLoadError as exc:
-        raise ModelUnavailable(str(exc)) from None
-    catalog = load_catalog()
-    missing = [name for name in info.class_names if name not in catalog]
-    if missing:
-        raise ModelUnavailable(
-            f"model {path} detects classes {missing} that are not in the object catalog "
-            f"(known: {catalog.names()}); register them with `slprnet objects add` or set "
-            "SLPRNET_OBJECTS_DIR"
-        )
-    try:
-        config = PostprocessConfig(
-            passes=settings.pose_passes,
-            alternative_class_prob=settings.pose_alternative_class_prob,
-            alternative_refine_ratio=settings.pose_alternative_refine_ratio,
-            alternative_skip_fraction=settings.pose_alternative_skip_fraction,
-            track_verify_ratio=settings.pose_track_verify_ratio,
-            icp=IcpConfig(
-                search_starts=settings.pose_search_starts,
-                track_distance_factors=settings.pose_track_distance_factors,
-            ),
-        )
-        estimator = PoseEstimator(
-            runner,
-            info,
-            [catalog.get(name) for name in info.class_names],
-            config,
-            workers=settings.pose_workers,
-            default_roi=settings.default_roi_box(),
-        )
-    except ValueError as exc:
-        raise ModelUnavailable(f"model {path}: {exc}") from None
-    if not quiet:
-        log.info(
-            "loaded model %s %s from %s: classes %s, N=%d, K=%d, onnxruntime threads %d/%d",
-            info.name,
-            info.version,
-            path,
-            list(info.class_names),
-            info.n_points,
-            info.k,
-            settings.intra_op_threads,
-            settings.inter_op_threads,
-        )
-    return estimator, path
-
-
-def warm_up_estimator(estimator: PoseEstimator, model_path: Path | None = None) -> float:
-    """One full estimate (ICP on) on a synthetic cloud, after sampling every class's surface, so that the
-    first request does not pay for lazy initialisation; returns its wall time in ms.
-
-    Raises:
-        ModelUnavailable: the model fails on it (e.g. outputs that break the model contract).
-    """
-    start = time.perf_counter()
-    for obj in estimator.objects.values():
-        # Each class's surface samples and the size of its usual visible side (what instance scores are
-        # taken over) are computed once, here rather than in the first request that meets the class.
-        estimator.surfaces.get(obj).typical_visible(estimator.config.icp.facing_cos)
-    cloud = warmup_cloud([c.diameter_m for c in estimator.classes], estimator.model_info.n_points)
-    try:
-        # The synthetic view need not lie in the model's crop (the training bin's cavity, which may
-        # exclude a floor 1 m away): its own box keeps every point, so the warm-up runs the network and
-        # ICP on the whole view whatever the default crop is.
-        box = np.stack([cloud.min(0), cloud.max(0)]).astype(np.float64)
-        estimator.estimate(cloud, EstimateOptions(roi=box, icp=True))
-    except Exception as exc:
-        raise ModelUnavailable(f"model {model_path} failed its warm-up run: {exc}") from exc
-    return (time.perf_counter() - start) * 1000.0
+        Raises:
+            ValueError: a bad depth image or intrinsics.
+        """
+        return CameraIntrinsics.for_image(depth, self.fx, self.fy, self.cx, self.cy)
 
 
 class InferenceEngine:
@@ -316,6 +214,7 @@ class InferenceEngine:
         """The model: name, version, units, N, K, config hash, default crop, classes (index, name, symmetry,
         diameter)."""
         info = self.model_info
+        stage = self.estimator.rotation_stage
         return {
             "name": info.name,
             "version": info.version,
@@ -333,6 +232,14 @@ class InferenceEngine:
                 }
                 for c in self.estimator.classes
             ],
+            "rotation_stage": None
+            if stage is None
+            else {
+                "version": stage.info.version,
+                "grid_size": stage.info.grid_size,
+                "crop_points": stage.info.crop_points,
+                "hypotheses": self.estimator.config.hypotheses,
+            },
         }
 
     def load_state(self) -> dict[str, int]:
@@ -455,11 +362,11 @@ class InferenceEngine:
     def _depth_now(
         self, depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, options: EstimateOptions
     ) -> EstimateResult:
-        k = intrinsics
         try:
+            camera = intrinsics.camera(depth)
             if self.processes is not None:
-                return self.processes.estimate_depth(depth, (k.fx, k.fy, k.cx, k.cy), depth_scale, options)
-            return self.estimator.estimate_depth(depth, k.fx, k.fy, k.cx, k.cy, depth_scale, options)
+                return self.processes.estimate_depth(depth, camera, depth_scale, options)
+            return self.estimator.estimate_depth(depth, camera, depth_scale, options)
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
         except BrokenProcessPool:

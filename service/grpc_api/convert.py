@@ -1,16 +1,21 @@
 """Mapping between the gRPC messages and the service's types.
 
-Responses are built from the HTTP API's :class:`~service.api.schemas.PoseResponse`, so both front ends
-report the very same numbers; requests become the pipeline's
-:class:`~slprnet.pipeline.estimator.EstimateOptions` (which the pipeline validates).
+Responses are built from the core's views (:mod:`service.core.views`), the same the HTTP API answers
+with, so both front ends report the very same numbers. Requests become the pipeline's
+:class:`~slprnet.pipeline.estimator.EstimateOptions` (which the pipeline validates) field by field, by
+name: an option of the message that the pipeline also has is carried over without a line of its own here.
+The message's ``track`` and ``track_id`` are the server's tracking (:mod:`service.grpc_api.server`), not
+the pipeline's; ``tests/architecture/test_options_contract.py`` checks that the message, the pipeline, the
+HTTP query and the SDK name the same options.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
-from service.api.schemas import ModelInfoResponse, PoseResponse
 from service.core.errors import InvalidInput
+from service.core.views import ModelInfoResponse, PoseResponse
 from service.grpc_api.generated import pose_estimation_pb2 as pb
 from slprnet.pipeline.estimator import EstimateOptions
 from slprnet.pipeline.types import MAX_PASSES
@@ -22,30 +27,36 @@ DEPTH_ENCODINGS = {
 }
 
 
+# The pipeline's options, by name; ``priors`` is the server's tracking, never on the wire.
+PIPELINE_OPTIONS = frozenset(f.name for f in dataclasses.fields(EstimateOptions)) - {"priors"}
+
+
 def options_from_proto(request: Any) -> EstimateOptions:
-    """``EstimatePosesRequest`` -> :class:`EstimateOptions` (``frame_id`` from the request)."""
+    """``EstimatePosesRequest`` -> :class:`EstimateOptions` (``frame_id`` from the request).
+
+    An unset optional field, or an empty repeated one, leaves the pipeline's default.
+    """
     o = request.options
-    roi = None
-    if o.HasField("roi"):
-        lo, hi = o.roi.min, o.roi.max
-        roi = [lo.x, lo.y, lo.z, hi.x, hi.y, hi.z]
     if o.HasField("max_instances") and o.max_instances < 1:
         raise InvalidInput("options.max_instances must be at least 1 (leave it unset for no cap)")
     if o.HasField("passes") and not 1 <= o.passes <= MAX_PASSES:
         raise InvalidInput(
             f"options.passes must lie in 1..{MAX_PASSES}, got {o.passes} (leave it unset for the server's)"
         )
-    return EstimateOptions(
-        roi=roi,
-        classes=list(o.classes) or None,
-        max_instances=o.max_instances if o.HasField("max_instances") else None,
-        icp=o.icp if o.HasField("icp") else True,
-        frame_id=request.frame_id or "camera",
-        max_depth=o.max_depth if o.HasField("max_depth") else None,
-        min_score=o.min_score if o.HasField("min_score") else None,
-        stop_early=o.stop_early,
-        passes=o.passes if o.HasField("passes") else None,
-    )
+    values: dict[str, Any] = {"frame_id": request.frame_id or "camera"}
+    for field in o.DESCRIPTOR.fields:
+        name = field.name
+        if name not in PIPELINE_OPTIONS:
+            continue
+        if field.is_repeated:
+            if len(getattr(o, name)):
+                values[name] = list(getattr(o, name))
+        elif not field.has_presence or o.HasField(name):
+            values[name] = getattr(o, name)
+    if "roi" in values:
+        lo, hi = o.roi.min, o.roi.max
+        values["roi"] = [lo.x, lo.y, lo.z, hi.x, hi.y, hi.z]
+    return EstimateOptions(**values)
 
 
 def response_to_proto(response: PoseResponse) -> Any:
@@ -98,4 +109,7 @@ def model_info_to_proto(info: ModelInfoResponse) -> Any:
         default_roi=None
         if info.default_roi is None
         else pb.Box(min=pb.Vector3(x=lo[0], y=lo[1], z=lo[2]), max=pb.Vector3(x=hi[0], y=hi[1], z=hi[2])),
+        rotation_stage=None
+        if info.rotation_stage is None
+        else pb.RotationStage(**info.rotation_stage.model_dump()),
     )

@@ -34,11 +34,11 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
-from service.api.schemas import ModelInfoResponse, PoseResponse
 from service.core import decoding
 from service.core.engine import InferenceEngine, Intrinsics
 from service.core.errors import InvalidInput, NotReady, ServiceError, Unavailable
 from service.core.tracks import TrackStore
+from service.core.views import ModelInfoResponse, PoseResponse
 from service.grpc_api.convert import (
     DEPTH_ENCODINGS,
     model_info_to_proto,

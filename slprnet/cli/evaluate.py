@@ -31,6 +31,18 @@ def register(parser: argparse.ArgumentParser) -> None:
         "default: the pipeline's)",
     )
     parser.add_argument(
+        "--no-rotation-stage",
+        action="store_true",
+        help="ignore the model's rotation stage: search every part from the uniform starts",
+    )
+    parser.add_argument(
+        "--fallback-score",
+        type=float,
+        default=None,
+        help="with the rotation stage, search a part from the uniform starts too when its best pose "
+        "from the hypotheses scores below this (0: never; default: the pipeline's)",
+    )
+    parser.add_argument(
         "--passes",
         type=int,
         default=None,
@@ -70,14 +82,19 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
 
         model = args.model or default_model_path()
         config = None
-        if args.search_starts is not None or args.passes is not None:
+        if args.search_starts is not None or args.passes is not None or args.fallback_score is not None:
             if args.search_starts is not None and args.search_starts < 0:
                 raise CliError(f"--search-starts must be >= 0, got {args.search_starts}")
             if args.passes is not None and args.passes < 1:
                 raise CliError(f"--passes must be >= 1, got {args.passes}")
+            if args.fallback_score is not None and not 0.0 <= args.fallback_score <= 1.0:
+                raise CliError(f"--fallback-score must lie in [0, 1], got {args.fallback_score}")
             defaults = PostprocessConfig()
             config = PostprocessConfig(
                 passes=defaults.passes if args.passes is None else args.passes,
+                fallback_score=defaults.fallback_score
+                if args.fallback_score is None
+                else args.fallback_score,
                 icp=IcpConfig(
                     search_starts=defaults.icp.search_starts
                     if args.search_starts is None
@@ -89,7 +106,12 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
         sampler = {"rs": "random"}.get(args.sampler, args.sampler)
         try:
             estimator = load_estimator(
-                model, threads=args.threads, config=config, sampler=sampler, num_samples=args.points
+                model,
+                threads=args.threads,
+                config=config,
+                sampler=sampler,
+                num_samples=args.points,
+                rotation_stage=not args.no_rotation_stage,
             )
         except (FileNotFoundError, ValueError) as exc:
             raise CliError(str(exc)) from None

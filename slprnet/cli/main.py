@@ -19,6 +19,7 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("objects", "slprnet.cli.objects", "list, inspect and register catalog objects"),
     ("data", "slprnet.cli.data", "generate, inspect and convert synthetic bin-picking scenes"),
     ("train", "slprnet.cli.train", "train SLPRNet on generated scenes"),
+    ("rotation", "slprnet.cli.rotation", "build crops for, train and export the per-instance rotation stage"),
     ("eval", "slprnet.cli.evaluate", "evaluate a model or a baseline with the Siléane protocol"),
     ("export", "slprnet.cli.export", "export a checkpoint to ONNX with the sampler fused in"),
     ("serve", "slprnet.cli.serve", "run the HTTP + gRPC pose service"),

@@ -21,6 +21,7 @@ from slprnet.pipeline.estimator import (
     PostprocessConfig,
     Runner,
 )
+from slprnet.pipeline.rotation_stage import STAGE_FILENAME, load_rotation_stage
 from slprnet.scenes.shard import Scene
 
 
@@ -35,6 +36,7 @@ def load_estimator(
     config: PostprocessConfig | None = None,
     sampler: str | None = None,
     num_samples: int | None = None,
+    rotation_stage: bool = True,
 ) -> PoseEstimator:
     """A :class:`PoseEstimator` for an ``.onnx`` model (onnxruntime) or a ``.pt`` checkpoint (torch).
 
@@ -56,10 +58,13 @@ def load_estimator(
                 f"{path} has its sampler fused in; --sampler and --points need a .pt checkpoint "
                 "(e.g. runs/shipped-v2/checkpoints/best.pt from benchmarks/model/ship_model.sh)"
             )
-        from slprnet.pipeline.onnx_runner import OnnxRunner
+        from slprnet.pipeline.loading import build_estimator, load_model
 
-        onnx_runner = OnnxRunner(path, intra_op_threads=threads, inter_op_threads=1)
-        runner, info = onnx_runner, onnx_runner.model_info()
+        loaded = load_model(path, intra_op_threads=threads, rotation_stage=rotation_stage)
+        catalog = load_catalog()
+        return build_estimator(
+            loaded, [catalog.get(n) for n in loaded.info.class_names], config, workers=threads
+        )
     else:
         # Torch is only imported for checkpoints: evaluating the shipped ONNX model needs no torch.
         from slprnet.network.runner import TorchRunner
@@ -77,8 +82,20 @@ def load_estimator(
             config_hash=str(meta["config_hash"]),
             input_roi=meta["input_roi"],
         )
+    stage = None
+    beside = path.parent / STAGE_FILENAME
+    if rotation_stage and beside.is_file():
+        # A checkpoint beside a rotation stage (the shipped slprnet.pt) is evaluated as the model it ships in.
+        stage = load_rotation_stage(beside, info.class_names, threads)
     catalog = load_catalog()
-    return PoseEstimator(runner, info, [catalog.get(n) for n in info.class_names], config, workers=threads)
+    return PoseEstimator(
+        runner,
+        info,
+        [catalog.get(n) for n in info.class_names],
+        config,
+        workers=threads,
+        rotation_stage=stage,
+    )
 
 
 class SlprnetDetector:
@@ -129,14 +146,13 @@ class SlprnetDetector:
         }
 
     def detect(self, scene: Scene, class_names: Sequence[str]) -> list[Detection]:
-        fx, fy, cx, cy = (float(v) for v in scene.intrinsics)
         options = self.options
         if self.known_classes:
             present = {class_names[int(c) - 1] for c in scene.inst_class}
             # A part the model does not know is one it cannot find: the filter names the others only.
             known = [name for name in self.estimator.model_info.class_names if name in present]
             options = dataclasses.replace(options, classes=known)
-        result = self.estimator.estimate_depth(scene.depth, fx, fy, cx, cy, scene.depth_scale, options)
+        result = self.estimator.estimate_depth(scene.depth, scene.camera, scene.depth_scale, options)
         return [
             Detection(inst.class_name, inst.R, inst.t, float(inst.score))
             for inst in result.instances

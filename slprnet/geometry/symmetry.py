@@ -49,7 +49,7 @@ from slprnet.geometry.rotations import (
     project_to_rotation,
 )
 
-__all__ = ["Symmetry", "SymmetryKind", "parse_symmetry", "rotation_error_deg"]
+__all__ = ["Symmetry", "SymmetryKind", "parse_symmetry", "rotation_error_deg", "symmetric_angles"]
 
 SymmetryKind = Literal["none", "finite", "revolution"]
 _KINDS: tuple[str, ...] = get_args(SymmetryKind)
@@ -467,3 +467,31 @@ def rotation_error_deg(R_est: npt.ArrayLike, R_true: npt.ArrayLike, symmetry: Sy
         return float(np.degrees(np.arccos(cos)))
     angles = geodesic_angle(a[None], b[None] @ np.asarray(symmetry.group))
     return float(np.degrees(np.min(angles)))
+
+
+def symmetric_angles(candidates: npt.ArrayLike, R_true: npt.ArrayLike, symmetry: Symmetry) -> FloatArray:
+    """:func:`rotation_error_deg` of many rotations against one, in radians.
+
+    Args:
+        candidates: ``(G, 3, 3)`` rotations.
+        R_true: ``(3, 3)`` the reference rotation.
+        symmetry: the object's symmetry (minimum over its group; the axis angle for revolution).
+
+    Returns:
+        ``(G,)`` angles in ``[0, pi]``.
+
+    Raises:
+        ValueError: ``candidates`` is not ``(G, 3, 3)`` or ``R_true`` not ``(3, 3)``.
+    """
+    cands = np.asarray(candidates, dtype=np.float64)
+    ref = np.asarray(R_true, dtype=np.float64)
+    if cands.ndim != 3 or cands.shape[1:] != (3, 3) or ref.shape != (3, 3):
+        raise ValueError(f"candidates must be (G, 3, 3) and R_true (3, 3), got {cands.shape} and {ref.shape}")
+    if symmetry.kind == "revolution":
+        axis = np.asarray(symmetry.axis, dtype=np.float64)
+        cos = np.clip((cands @ axis) @ (ref @ axis), -1.0, 1.0)
+        return np.arccos(np.abs(cos) if symmetry.flip else cos)
+    # trace(c^T R g) over the group; the largest trace is the smallest angle.
+    equivalents = ref[None] @ np.asarray(symmetry.group, dtype=np.float64)  # (S, 3, 3)
+    traces = np.einsum("gij,sij->gs", cands, equivalents).max(axis=1)
+    return np.arccos(np.clip((traces - 1.0) / 2.0, -1.0, 1.0))

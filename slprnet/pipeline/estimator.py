@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from slprnet.geometry.camera import CameraIntrinsics, depth_to_points
 from slprnet.pipeline.hypotheses import (
     DepthSupport,
     SearchOutcome,
@@ -40,12 +41,12 @@ from slprnet.pipeline.postprocess import (
 )
 from slprnet.pipeline.preprocess import (
     PreprocessedCloud,
-    depth_to_points,
     preprocess_points,
     resample_indices,
     validate_roi,
 )
 from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, refine_pose
+from slprnet.pipeline.rotation_stage import RotationStage, instance_segments
 from slprnet.pipeline.types import (
     NO_REFINEMENT,
     EstimateOptions,
@@ -81,9 +82,9 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 Runner = Callable[[np.ndarray], Mapping[str, np.ndarray]]
-# One instance's work in the pose search: the network's instance, its alternative classes, and the prior
-# (with its class index) it is first tracked from.
-_SearchJob = tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None]
+# One instance's work in the pose search: the network's instance, its alternative classes, the prior
+# (with its class index) it is first tracked from, and the rotation stage's hypotheses per class index.
+_SearchJob = tuple[Instance, tuple[int, ...], tuple[int, PosePrior] | None, Mapping[int, np.ndarray] | None]
 
 
 class ModelOutputError(RuntimeError):
@@ -133,6 +134,8 @@ class PoseEstimator:
         default_roi: the crop of a cloud whose options name no ROI: ``"model"`` (the box the model's
             training clouds were cropped to, :attr:`ModelInfo.input_roi`, or none), ``None`` (no crop),
             or a box (see :func:`~slprnet.pipeline.preprocess.validate_roi`).
+        rotation_stage: the model's second stage (:class:`~slprnet.pipeline.rotation_stage.RotationStage`),
+            whose hypotheses the pose search starts from; None searches from uniform starts only.
 
     Raises:
         ValueError: an object of a model class is missing.
@@ -146,8 +149,10 @@ class PoseEstimator:
         config: PostprocessConfig | None = None,
         workers: int = 0,
         default_roi: Any = "model",
+        rotation_stage: RotationStage | None = None,
     ) -> None:
         self.runner = runner
+        self.rotation_stage = rotation_stage
         self.model_info = model_info
         if isinstance(default_roi, str):
             if default_roi != "model":
@@ -268,7 +273,7 @@ class PoseEstimator:
 
         results = []
         for b, (p, o, keep) in enumerate(zip(pre, opts, filters, strict=True)):
-            searched = o.icp and self.config.icp.search_starts > 0
+            searched = o.icp and self.searches
             rows = slice(starts[b], starts[b + 1])
             votes, voters = merge_passes(outputs[rows], batch[rows])
             start = time.perf_counter()
@@ -283,26 +288,41 @@ class PoseEstimator:
                 max_instances=None if searched else o.max_instances,
                 min_score=0.0 if searched else o.min_score,
             )
+            if instances:
+                segments = instance_segments(
+                    p.full,
+                    voters[np.asarray(votes["sample_index"], dtype=np.int64)],
+                    [
+                        inst.members if inst.members is not None else np.zeros(0, np.int64)
+                        for inst in instances
+                    ],
+                )
+                instances = [inst.replace(segment=seg) for inst, seg in zip(instances, segments, strict=True)]
             t_post = _ms(start)
             start = time.perf_counter()
             alternatives = (
                 alternative_classes(votes, instances, self.classes, self.config, keep) if searched else None
             )
+            start = time.perf_counter()
             priors: list[PosePrior] = []
+            # The rotation stage runs inside the search (a wave of parts at a time, so a pick request pays
+            # for the parts it searches only); its time is the second network's inference, not ICP's.
+            stage_ms: list[float] = []
             if o.icp and instances:
                 stop_at = (o.max_instances, o.min_score) if o.stop_early and o.max_instances else None
                 instances, priors = self._refine(
-                    instances, SceneCloud(p.full), alternatives, stop_at, o.priors
+                    instances, SceneCloud(p.full), alternatives, stop_at, o.priors, stage_ms=stage_ms
                 )
             if searched:
                 instances = select_instances(instances, self.config, o.max_instances, o.min_score)
-            t_icp = _ms(start)
+            t_icp = _ms(start) - sum(stage_ms)
+            t_inf_b = t_inf + sum(stage_ms)
             timing = {
                 "preprocess": t_pre[b],
-                "inference": t_inf,
+                "inference": t_inf_b,
                 "postprocess": t_post,
                 "icp": t_icp,
-                "total": t_pre[b] + t_inf + t_post + t_icp,
+                "total": t_pre[b] + t_inf_b + t_post + t_icp,
             }
             results.append(
                 EstimateResult(
@@ -319,27 +339,69 @@ class PoseEstimator:
     def estimate_depth(
         self,
         depth: np.ndarray,
-        fx: float,
-        fy: float,
-        cx: float,
-        cy: float,
+        intrinsics: CameraIntrinsics,
         depth_scale: float,
         options: EstimateOptions | None = None,
         stride: int = 1,
     ) -> EstimateResult:
-        """Instances in a depth image (see :func:`~slprnet.pipeline.preprocess.depth_to_points`).
+        """Instances in a depth image ``(H, W)`` of ``intrinsics``'s size, in ``depth_scale`` metres per
+        unit (see :func:`~slprnet.geometry.camera.depth_to_points`).
 
         ``timing_ms["preprocess"]`` includes the back-projection.
         """
         start = time.perf_counter()
-        points = depth_to_points(depth, fx, fy, cx, cy, depth_scale, stride=stride)
+        points = depth_to_points(depth, intrinsics, depth_scale, stride=stride)
         t_depth = _ms(start)
         result = self.estimate(points, options)
         result.timing_ms["preprocess"] += t_depth
         result.timing_ms["total"] += t_depth
         return result
 
+    @property
+    def searches(self) -> bool:
+        """Whether refinement is the pose search (uniform starts or the rotation stage's hypotheses)
+        rather than ICP from the network's pose alone."""
+        return self.config.icp.search_starts > 0 or self.rotation_stage is not None
+
     # -- steps --------------------------------------------------------------------------------------
+
+    def hypotheses(
+        self, instances: Sequence[Instance], alternatives: Sequence[tuple[int, ...]] | None
+    ) -> list[dict[int, np.ndarray] | None]:
+        """Per instance, the rotation stage's start rotations for its class and each alternative class
+        (one network call for the whole frame); None for an instance without a segment."""
+        if self.rotation_stage is None:
+            raise ValueError("this estimator's model has no rotation stage")
+        alts = list(alternatives) if alternatives is not None else [() for _ in instances]
+        rows: list[tuple[int, int]] = []
+        segments, indices, diameters, symmetries = [], [], [], []
+        for i, (inst, others) in enumerate(zip(instances, alts, strict=True)):
+            if inst.segment is None or len(inst.segment) == 0:
+                continue
+            for index in (inst.class_index, *others):
+                spec = self.classes[index - 1]
+                rows.append((i, index))
+                segments.append(inst.segment)
+                indices.append(index)
+                diameters.append(spec.diameter_m)
+                symmetries.append(spec.symmetry)
+        out: list[dict[int, np.ndarray] | None] = [None] * len(instances)
+        if not rows:
+            return out
+        found = self.rotation_stage.hypotheses(
+            segments,
+            indices,
+            diameters,
+            symmetries,
+            self.config.hypotheses,
+            np.radians(self.config.hypothesis_separation_deg),
+        )
+        for (i, index), hyp in zip(rows, found, strict=True):
+            per_class = out[i]
+            if per_class is None:
+                per_class = out[i] = {}
+            per_class[index] = hyp.rotations
+        return out
 
     @staticmethod
     def _options_per_cloud(
@@ -410,11 +472,13 @@ class PoseEstimator:
         alternatives: Sequence[tuple[int, ...]] | None = None,
         stop_at: tuple[int, float | None] | None = None,
         priors: Sequence[PosePrior] | None = None,
+        stage_ms: list[float] | None = None,
     ) -> tuple[list[Instance], list[PosePrior]]:
-        """The instances refined (or searched), and the priors the search leaves for the next frame."""
+        """The instances refined (or searched), and the priors the search leaves for the next frame;
+        ``stage_ms`` collects the milliseconds the rotation stage took."""
         icp: IcpConfig = self.config.icp
-        if icp.search_starts > 0:
-            return self._search(instances, scene, alternatives, stop_at, priors)
+        if self.searches:
+            return self._search(instances, scene, alternatives, stop_at, priors, stage_ms)
 
         def refine_one(inst: Instance) -> Instance:
             spec, surface = self._class_surface(inst.class_index)
@@ -491,6 +555,7 @@ class PoseEstimator:
         alternatives: Sequence[tuple[int, ...]] | None = None,
         stop_at: tuple[int, float | None] | None = None,
         priors: Sequence[PosePrior] | None = None,
+        stage_ms: list[float] | None = None,
     ) -> tuple[list[Instance], list[PosePrior]]:
         """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
         on the worker threads; the score becomes the share of the refined pose's visible side that the
@@ -509,6 +574,11 @@ class PoseEstimator:
         that prior's pose (:meth:`_match_priors`, :func:`~slprnet.pipeline.hypotheses.track_pose`) and
         searched only when that pose no longer scores :attr:`PostprocessConfig.track_keep_ratio` of the
         prior's searched score.
+
+        With a rotation stage, each wave's instances get its hypotheses first (one network call per wave,
+        :meth:`hypotheses`; its milliseconds are appended to ``stage_ms``) and are searched from those
+        rotations; only when its best pose scores below :attr:`PostprocessConfig.fallback_score`
+        is it searched again from the uniform starts (``icp.search_starts``), keeping the better fit.
         """
         icp: IcpConfig = self.config.icp
         alts: list[tuple[int, ...]] = (
@@ -561,22 +631,41 @@ class PoseEstimator:
             return kept.replace(track=Track(prior.searched_score, prior.tracked_frames + 1))
 
         def search_one(job: _SearchJob) -> Instance | None:
-            inst, others, match = job
+            inst, others, match, starts = job
             if match is not None:
                 tracked = track(inst, *match)
                 if tracked is not None:
                     return tracked
+            if starts is None:
+                return search_from(inst, others, None)[0]
+            best, area = search_from(inst, others, starts)
+            fallback = self.config.fallback_score
+            if icp.search_starts == 0 or fallback <= 0 or (best is not None and best.score >= fallback):
+                return best
+            uniform, uniform_area = search_from(inst, others, None)
+            return uniform if uniform is not None and uniform_area > area else best
+
+        def search_from(
+            inst: Instance, others: tuple[int, ...], starts: Mapping[int, np.ndarray] | None
+        ) -> tuple[Instance | None, float]:
+            """The instance searched as its class and its alternatives (from ``starts`` per class, or
+            uniform starts), with the area its best fit explains."""
             searched = []
             for index in (inst.class_index, *others):
                 spec, surface = self._class_surface(index)
-                outcome = search_instance(scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp)
+                rotations = None if starts is None else starts.get(index)
+                if starts is not None and rotations is None:
+                    continue
+                outcome = search_instance(
+                    scene, inst.R, inst.t, surface, spec.diameter_m, spec.symmetry, icp, rotations
+                )
                 if outcome is not None and outcome.candidates:
                     # (None: fewer scene points near it than ICP needs, no part can be there.)
                     searched.append((index, spec, surface, outcome))
                     if index == inst.class_index and others and self._settles_class(outcome, surface):
                         break  # the network's class explains the part: its alternatives are not searched
             if not searched:
-                return None
+                return None, -np.inf
             areas = [s[3].explained_area(s[2], icp.violation_weight) for s in searched]
             if self.config.alternative_choice == "searched":
                 # The class is chosen on the search's fits; only the winner pays for refinement.
@@ -598,7 +687,7 @@ class PoseEstimator:
                 ) * surface.area_per_sample_m2
                 if area > best_area:
                     best_area, best = area, as_class(inst, index, surface, result)
-            return best
+            return best, best_area
 
         diameters = {spec.index: spec.diameter_m for spec in self.classes}
 
@@ -608,11 +697,21 @@ class PoseEstimator:
                 ranked, diameters, self.config.nms_radius_factor, self.config.nms_across_classes
             )
 
-        jobs = list(zip(instances, alts, matched, strict=True))
+        jobs: list[_SearchJob] = [
+            (inst, others, match, None) for inst, others, match in zip(instances, alts, matched, strict=True)
+        ]
         # (network instance, what the search or tracking made of it), every instance searched.
         done: list[tuple[Instance, Instance]] = []
 
         def run(wave: list[_SearchJob]) -> None:
+            if self.rotation_stage is not None:
+                t_stage = time.perf_counter()
+                starts = self.hypotheses([job[0] for job in wave], [job[1] for job in wave])
+                wave = [
+                    (inst, others, match, s) for (inst, others, match, _), s in zip(wave, starts, strict=True)
+                ]
+                if stage_ms is not None:
+                    stage_ms.append(_ms(t_stage))
             results = self.workers.map(search_one, wave)
             done.extend((job[0], found) for job, found in zip(wave, results, strict=True) if found)
 

@@ -17,13 +17,11 @@ an *inlier* when the scene has a point at the same depth on its ray, *occluded* 
 sees through the place the model claims to fill). Rays are matched by direction, so it works for any cloud,
 with or without camera intrinsics.
 
-Measured with the shipped v0.2 model on the first 20 hard test_single bins (``slprnet eval``, see
-benchmarks/model/README.md): mean Siléane AP 0.028 refining the network's poses alone, 0.560 with the search
-(one pass), 0.614 with three passes; 1.2 / 4.8 / 7.0 s per bin on 2 cores (15 ICP iterations per start; 100
-lifted the three-pass figure to 0.671). After the search, an instance's
-score is the share of its visible side the depth confirms (:meth:`DepthSupport.confirmed_fraction`): median
-0.81 for correct poses, 0.05 for wrong ones (benchmarks/model/failure_analysis.py), which is what request
-score thresholds act on.
+With a network that does not regress rotations well, the search is what makes the poses right, and it is
+most of an estimate's time (``benchmarks/RESULTS.md``; ``bash benchmarks/model/ablate_pipeline.sh`` measures
+the pipeline with and without it). After the search, an instance's score is the share of its visible side
+the depth confirms (:meth:`DepthSupport.confirmed_fraction`): high for correct poses, low for wrong ones
+(``benchmarks/model/failure_analysis.py``), which is what request score thresholds act on.
 """
 
 from __future__ import annotations
@@ -452,6 +450,7 @@ def search_instance(
     diameter_m: float,
     symmetry: Symmetry,
     config: IcpConfig,
+    rotations: np.ndarray | None = None,
 ) -> SearchOutcome | None:
     """Multi-start search from the network's centre (the rounds of :func:`search_pose`).
 
@@ -462,6 +461,8 @@ def search_instance(
         diameter_m: object diameter.
         symmetry: object symmetry (decides the start rotations).
         config: search and ICP thresholds.
+        rotations: ``(H, 3, 3)`` the start rotations besides ``R`` (a rotation stage's hypotheses), or
+            None for ``config.search_starts`` spread over the symmetry quotient (and the offset centres).
 
     Returns:
         The search's candidates, or None when too few scene points lie near the instance to judge any
@@ -474,11 +475,10 @@ def search_instance(
     crop, rays, tolerance = judged
     target = scene_target(crop, diameter_m, config.search_voxel_factor, config)
     step = max(len(surface.points) // config.search_samples, 1)
-    starts = np.concatenate(
-        [np.asarray(R, dtype=np.float64)[None], start_rotations(symmetry, config.search_starts)]
-    )
+    others = start_rotations(symmetry, config.search_starts) if rotations is None else rotations
+    starts = np.concatenate([np.asarray(R, dtype=np.float64)[None], np.asarray(others, dtype=np.float64)])
     centres = np.broadcast_to(t, (len(starts), 3))
-    if config.search_offset_factor > 0 and config.search_offset_starts > 0:
+    if rotations is None and config.search_offset_factor > 0 and config.search_offset_starts > 0:
         shifted = offset_centres(t, config.search_offset_factor * diameter_m)
         rotations = start_rotations(symmetry, config.search_offset_starts)
         starts = np.concatenate([starts, np.tile(rotations, (len(shifted), 1, 1))])
@@ -511,8 +511,8 @@ def search_instance(
 
 def _unleashed(config: IcpConfig) -> IcpConfig:
     # The depth test judges every refined pose, so ICP needs no leash here: a move limit would only return
-    # the coarser search pose where fine ICP turned or slid it further (measured: AP 0.47 with the
-    # network path's 30 degree / 0.25 diameter limits, 0.52 without, 10 hard scenes).
+    # the coarser search pose where fine ICP turned or slid it further, which gave worse poses
+    # (docs/tuning.md).
     return replace(config, max_rotation_deg=180.0, max_translation_factor=config.search_crop_factor)
 
 

@@ -29,7 +29,7 @@ from slprnet.pipeline.preprocess import roi_tuple
 # Keys of the ONNX model's metadata_props (docs/ARCHITECTURE.md, "ONNX metadata").
 METADATA_KEYS = ("name", "version", "class_names", "symmetries", "n_points", "k", "units", "config_hash")
 # Most network passes a request may ask for: each is one more cloud in the network's batch, and 16 already
-# take ~5x the default three's inference time for little more than the votes three give.
+# take several times the default three's inference time for little more than the votes three give.
 MAX_PASSES = 16
 
 
@@ -187,10 +187,12 @@ class IcpConfig:
     Attributes:
         method: ``"generalized"`` (Open3D generalized ICP, plane-to-plane; the default) or
             ``"point_to_plane"`` (Open3D point-to-plane with a Tukey kernel, a stage redone point-to-point
-            where it blows up). See :mod:`slprnet.pipeline.refine` for the measurement behind the default.
-        model_points: surface points sampled once per object (2000: 13-17 ms per point-to-plane ICP here).
+            where it blows up). :mod:`slprnet.pipeline.refine` says why generalized is the default.
+        model_points: surface points sampled once per object (enough to constrain a pose, few enough
+            that one ICP stays in the tens of milliseconds).
         distance_factors: max correspondence distance per coarse-to-fine stage; (0.2, 0.1, 0.05) is
-            2 / 1 / 0.5 cm for a 10 cm part, which gave 0.5 mm / 1.5° in 28 ms (ENVIRONMENT.md).
+            2 / 1 / 0.5 cm for a 10 cm part: the first stage reaches the network's translation error, the
+            last one the depth noise.
         min_distance_m: floor of those distances, about the depth noise of a bin-picking sensor.
         max_iterations: ICP iterations per stage.
         convergence_tolerance: a stage stops early once an iteration changes its fitness by less than
@@ -198,15 +200,12 @@ class IcpConfig:
             ``relative_rmse``, absolute differences despite their names; 1e-6 is Open3D's default). Below
             one inlier's share of the fitness (1 / the visible samples, ~1e-3), it means: no inlier gained
             or lost, and the RMSE moved by less than the tolerance. 1e-5 (10 µm) stops the stages that only
-            creep: first 20 hard bins, 3 passes (``benchmarks/model/sweep_search.py``,
-            ``reports/sweep_convergence_*``): test_single AP 0.811 against 0.797 at Open3D's 1e-6, 6.8 vs
-            7.5 s per bin; test_mixed 0.738 for both, 12.0 vs 14.5 s; 1e-4 gives 0.801 / 0.739 at 6.6 /
-            11.4 s.
+            creep on micrometre steps, which Open3D's default lets run to ``max_iterations``
+            (``docs/tuning.md``).
         source_normals: give generalized ICP the model samples' own (mesh) normals; off, Open3D estimates
-            each sample's normal from its 20 nearest samples, every stage. Why off: first 20 hard
-            test_single bins, 3 passes (``sweep_search.py``, ``reports/sweep_source_normals_*``), AP 0.799
-            with against 0.811 without, at the same 6.5 s per bin; only the network-pose path (no search,
-            one pass) gains time: 0.82 vs 0.91 s per test_mixed bin (``reports/sweep_fast_profile_*``).
+            each sample's normal from its 20 nearest samples, every stage. Off because the estimated
+            normals gave the better poses at the same cost; only the network-pose path (no search) saves a
+            little time with the mesh's (``docs/tuning.md``).
         crop_radius_factor: scene points within this radius of the instance centre are matched; 0.6 covers
             the whole object (radius 0.5) plus the network's translation error.
         target_voxel_factor: voxel size used to thin dense crops (full-resolution depth), 0 to disable;
@@ -225,14 +224,10 @@ class IcpConfig:
         search_samples: model samples used by the search (every ``model_points // search_samples``-th).
         search_distance_factors, search_iterations: rounds of point-to-point ICP (correspondence distance
             per round, iterations per pose): all starts in the first round, survivors in the next. Open3D
-            stops a converged ICP early, so the cap only spends time on poses still moving: 100 lifts the
-            v0.2 model's AP from 0.557 (15) to 0.632 at about the same time per bin, 200 changes nothing
-            (first 10 test_single bins, one pass; ``benchmarks/model/sweep_search.py``).
+            stops a converged ICP early, so a generous cap only spends time on poses still moving.
         search_convergence_tolerance: the same early stop for the search's point-to-point ICP. Why it
-            stays at Open3D's 1e-6: point-to-point ICP creeps, and stopping it sooner leaves poses short of
-            their basin; first 20 hard test_single bins, 3 passes (``sweep_search.py``,
-            ``reports/sweep_search_convergence_test_single_20.txt``): 1e-4 gives AP
-            0.770 and 1e-3 0.659 against 0.797, for 18-21 % less time per bin.
+            stays at Open3D's 1e-6: point-to-point ICP creeps towards the basin, and stopping it sooner
+            leaves poses short of it (``docs/tuning.md``).
         search_survivors: poses that go on to the next round after each round but the last (one entry
             fewer than ``search_distance_factors``; the last round keeps ``search_keep``).
         search_crop_factor: scene points within this radius of the network's centre are searched (0.8:
@@ -243,30 +238,22 @@ class IcpConfig:
             rotations (asymmetric count, fewer for symmetric objects as for ``search_starts``) from each of
             six centres shifted by this factor along and across the camera ray
             (:func:`slprnet.pipeline.hypotheses.offset_centres`); all starts compete in the same rounds.
-            0 turns it off. Why it exists: of the visible parts v0.5 missed in the first 20 hard
-            test_single bins, 56 of 88 were poses the depth test prefers but the search never reached,
-            most of them brackets and bricks flipped 90-180 degrees around a network centre 0.14-0.29
-            diameters off (``benchmarks/model/search_misses.py --scenes 20``). Why it is off: on those
-            bins (``sweep_search.py``, 3 passes) 0.15 with 24 starts gives AP 0.760 vs 0.768 at 20.6 vs
-            10.2 s per bin: brackets and gears gain what candlesticks lose, as more starts also give the
-            depth test more wrong poses to prefer.
+            0 turns it off. Why it exists: many misses are poses the depth test prefers but the search
+            never reached, brackets and bricks flipped around a network centre a fraction of a diameter
+            off (``benchmarks/model/search_misses.py``). Why it is off: more starts also give the depth
+            test more wrong poses to prefer, and it cost about twice the time for no gain
+            (``docs/tuning.md``).
         search_self_occlusion: the search's ICP source and depth test use the model samples the camera
             sees under each pose (:meth:`~slprnet.pipeline.refine.ModelSurface.visible`: facing it and not
             hidden by the model itself, a ray cast against the mesh), as the refinement's final depth test
             does; off, only the camera-facing ones (by their normals). Why: for a non-convex part (the
             bracket's inner faces, the bunny's ears) a facing sample hidden by the part itself reads as
             missing evidence, so the search ranked the true pose below wrong ones that the final test
-            prefers (``search_misses.py``: 56 of v0.5's 88 misses were poses the final test prefers but
-            the search never reached). First 20 hard bins, v0.6.0, 3 passes (``sweep_search.py``,
-            ``benchmarks/model/reports/sweep_self_occlusion_*``): test_single AP 0.801 vs 0.783 off
-            (bunny 0.953 vs 0.881, bracket 0.621 vs 0.579) at 13.3 vs 10.9 s per bin; test_mixed 0.720 vs
-            0.697 (every class up) at 25.9 vs 23.7 s.
+            prefers (``docs/tuning.md``).
         refine_score_ratio: of those, only the ones whose search score reaches this fraction of the best
             one's are refined (the refinement's generalized ICP is the costliest step of the pipeline; a
-            candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``. First
-            10 hard test_mixed bins, one pass (``benchmarks/model/sweep_search.py``): 0.9 gives AP 0.438 vs
-            0.439 at 11.2 vs 12.4 s per bin (-9 %); off by default so that the committed demo and card
-            figures stay reproducible, a candidate for the next default.
+            candidate far behind after the search rarely overtakes). 0 refines all ``search_keep``: off
+            by default, since the shipped figures were measured so (``docs/tuning.md``).
         depth_tolerance_factor: depth difference still counted as the same surface in the depth test
             (floored at ``min_distance_m``).
         violation_weight: weight of a model sample the camera sees through, against one that matches.
@@ -274,15 +261,13 @@ class IcpConfig:
             carried over from an earlier frame (:attr:`EstimateOptions.priors`). Why the last stage only:
             a part that stayed is within a millimetre or two of its prior, and one that moved further is
             searched again anyway (its refined score falls below :attr:`PostprocessConfig.track_keep_ratio`
-            of its searched score); the coarse stages only cost time. First 20 hard test_mixed bins
-            (``benchmarks/model/tracking.py``, ``reports/tracking_*``): see ``benchmarks/model/README.md``.
+            of its searched score); the coarse stages only cost time (``benchmarks/model/tracking.py``).
         score_view_fraction: a searched instance's score, the share of its visible side the depth data
             confirms, is taken over at least this fraction of the object's typical visible side (the
             median over views, :meth:`~slprnet.pipeline.refine.ModelSurface.typical_visible`): a pose that
             shows the camera a sliver only (a gear edge-on, fitted into another part's face) cannot score
-            high on a handful of confirmed samples. 0 turns it off. First 10 hard test_mixed bins, one
-            pass (``benchmarks/model/sweep_search.py``): AP 0.440 off, 0.439 at 0.5 (the ranking of
-            correct poses hardly changes); in the demo, wrong edge-on gears had been picked at 0.65.
+            high on a handful of confirmed samples (the UR5 demo picked such wrong edge-on gears). 0 turns
+            it off; the ranking of correct poses hardly changes with it.
     """
 
     method: str = "generalized"
@@ -371,8 +356,8 @@ class PostprocessConfig:
             belong to barely visible instances whose votes are the least reliable (paper, Eq. 7).
         max_vote_offset_factor: a predicted centre farther than this from its own point is impossible
             (the centroid of a part lies within one diameter of each of its surface points) and is dropped.
-        bandwidth_factor: mean-shift bandwidth; 0.25 kept recall >= 0.98 on hand-made piles with vote noise
-            up to 0.1 x diameter (see postprocess.py for the measurement).
+        bandwidth_factor: mean-shift bandwidth; 0.25 keeps neighbouring parts apart while noisy votes of
+            one part still meet (:mod:`slprnet.pipeline.postprocess`, ``docs/tuning.md``).
         min_support: fewest votes (sampled points) an instance needs.
         rotation_outlier_deg: members whose (symmetry-aware) rotation is farther than this from the
             cluster's medoid are left out of the rotation average.
@@ -384,41 +369,32 @@ class PostprocessConfig:
         resample_seed: seed of the deterministic resampling to N points.
         passes: resamplings of each cloud the network sees (seeds ``resample_seed + i``), their votes
             clustered together; the network sees only N of the cloud's points and samples K of those, so a
-            sparsely sampled part may get too few votes in one pass (measured with v0.1 on 10 hard bins:
-            mean AP 0.52 with 1 pass, 0.60 with 3, 0.56 with 5 — noise is about 0.03 at 10 bins).
+            sparsely sampled part may get too few votes in one pass; three gave the best poses, more
+            only cost time (``docs/tuning.md``).
         min_points: fewest points a cloud must keep after cleaning.
         alternative_class_prob: with the pose search on, an instance is also searched as every other
             class whose mean probability among the votes near its centre reaches this, and it keeps the
             class whose fit explains the most observed surface (the network confuses classes in mixed
             bins; a part searched with the wrong model is lost). 1 or more turns it off; a request's class
-            filter limits it. Measured on the first 10 hard bins, 3 passes (``benchmarks/model/
-            sweep_search.py``): test_mixed AP 0.261 off, 0.285 at 0.25, 0.340 at 0.15, 0.369 at 0.10,
-            0.473 at 0.05 (5.6 -> 15.8 s per bin); test_single 0.690 off, 0.668 at 0.05 (5.3 -> 11.6 s):
-            single-class bins lose a little and pay twice the time, so a cell that knows its bin's part
-            should pass it as the class filter.
+            filter limits it. It lifts mixed bins a lot and costs single-class bins a little and about
+            twice the time, so a cell that knows its bin's part should pass it as the class filter
+            (``docs/tuning.md``).
         alternative_skip_fraction: an instance's alternative classes are not searched when the search
             as its network class already confirms at least this share of the visible side of its best fit
-            (the instance score's measure, over the search's samples); 0 searches them always. Why off:
-            first 20 hard test_mixed bins, 3 passes (``sweep_search.py``,
-            ``reports/sweep_alternative_skip_*``): 0.9 and 0.8 keep AP 0.738 at 12.0 / 11.9 s per bin
-            against 12.9 (-7 %), 0.6 gives 0.735 at 10.9 s, 0.4 0.724 at 10.3 s; a saving too small to
-            change the shipped figures for, kept for integrators (``SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION``).
-        max_alternative_classes: at most this many alternatives per instance, most probable first
-            (mixed, same bins: 1 -> AP 0.362 at 11.4 s per bin, 2 -> 0.405 at 13.9 s, 4 -> 0.473 at 15.8 s).
+            (the instance score's measure, over the search's samples); 0 searches them always. Off: the
+            saving (a few per cent of a mixed bin at 0.8-0.9) is too small to change the shipped figures
+            for; kept for integrators (``SLPRNET_POSE_ALTERNATIVE_SKIP_FRACTION``, ``docs/tuning.md``).
+        max_alternative_classes: at most this many alternatives per instance, most probable first (each
+            one more search per instance; fewer lose mixed-bin parts the network confused).
         alternative_choice: ``"searched"``: the class is chosen by the area the multi-start search's
             best fit explains, and only that class's candidates are refined; ``"refined"``: every class is
             refined and chosen by its refined fit (the refinement's generalized ICP is the costliest step
-            of the pipeline, so that pays it once per class). First 10 hard test_mixed bins, one pass
-            (``benchmarks/model/sweep_search.py``): refined AP 0.440 at 24.8 s per bin, searched 0.392 at
-            16.8 s (measured while another benchmark shared the 2 cores).
+            of the pipeline, so that pays it once per class, and chooses better: ``docs/tuning.md``).
         alternative_refine_ratio: with ``"refined"``, only the classes whose search fit explains at least
             this fraction of the best class's explained area are refined (0 refines every class searched;
             a class whose search fit is far behind rarely wins after refinement, and each refinement is
-            three generalized-ICP stages per candidate). First 20 hard test_mixed bins, v0.6.1 weights,
-            3 passes (``sweep_search.py``, ``benchmarks/model/reports/
-            sweep_alternative_refine_ratio_test_mixed_20.json``): AP 0.738 at 0.5, 0.718 at 0.8, against
-            0.720 at 0 (the recipe's eval run), at 15.9 / 14.3 / 18.5 s per bin (mean; not one run);
-            test_single 0.797 at 0.5 vs 0.801 at 0 (bunny 0.934 vs 0.953), 7.0 vs 9.4 s median per bin.
+            three generalized-ICP stages per candidate; fewer refined alternatives also switch fewer parts
+            to a wrong class: ``docs/tuning.md``).
         track_radius_factor: a pose of an earlier frame (:attr:`EstimateOptions.priors`) is tried for a
             detected instance of its class (or of one of the instance's alternative classes) whose network
             centre lies within this radius of the network centre the pose was found for; nearest pairs
@@ -429,10 +405,8 @@ class PostprocessConfig:
         track_verify_ratio: a prior whose pose, unmoved, already scores at least this fraction of the
             score the search gave that part is kept as it is, without ICP (a part that has not moved; ICP
             would only move it by the new frame's noise, at several times the cost of the depth test); 0
-            refines every prior. Measured (``benchmarks/model/tracking.py``, 12 mixed test bins): 0.95
-            halves a static bin's tracked frame (0.032x its search against 0.060x) at the same AP (0.719
-            against 0.720); in the UR5 demo, where picks move parts, 25 of 30 picks against 24 of 31 and
-            the same perception time (3.52 / 3.48 s, side by side, ``benchmarks/demo/README.md``).
+            refines every prior. It saves most on a static bin; where picks move parts between frames it
+            changes little (``benchmarks/model/tracking.py``, ``docs/tuning.md``).
         track_max_frames: a part carried over this many frames in a row is searched again, which bounds
             how long a pose can drift from what a new search would find.
         track_min_score, track_visibility_rise: a part whose search scored below ``track_min_score`` (a
@@ -440,6 +414,12 @@ class PostprocessConfig:
             the network sees more of it than in the frame before (its mean predicted visibility rose by more
             than ``track_visibility_rise``): a part a pick uncovers is searched in the next frame, not only
             after ``track_max_frames``, while parts that stay buried are not searched frame after frame.
+        hypotheses: with a rotation stage (:mod:`~slprnet.pipeline.rotation_stage`), the rotation modes
+            per instance and class that the pose search starts from (the network's own rotation is one more).
+        hypothesis_separation_deg: the least angle (symmetry-aware) between two of those modes.
+        fallback_score: with a rotation stage, a part whose best pose from the hypotheses scores below
+            this is searched again from ``icp.search_starts`` uniform starts, and keeps the better fit; 0
+            never falls back (nor does ``icp.search_starts = 0``).
         icp: :class:`IcpConfig`.
     """
 
@@ -466,9 +446,20 @@ class PostprocessConfig:
     track_max_frames: int = 10
     track_min_score: float = 0.5
     track_visibility_rise: float = 0.15
+    hypotheses: int = 8
+    hypothesis_separation_deg: float = 20.0
+    fallback_score: float = 0.5
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
+        if self.hypotheses < 1:
+            raise ValueError(f"hypotheses must be >= 1, got {self.hypotheses}")
+        if not 0.0 <= self.hypothesis_separation_deg < 180.0:
+            raise ValueError(
+                f"hypothesis_separation_deg must lie in [0, 180), got {self.hypothesis_separation_deg}"
+            )
+        if not 0.0 <= self.fallback_score <= 1.0:
+            raise ValueError(f"fallback_score must lie in [0, 1], got {self.fallback_score}")
         if self.alternative_choice not in ("searched", "refined"):
             raise ValueError(
                 f"alternative_choice must be 'searched' or 'refined', got {self.alternative_choice!r}"
@@ -528,9 +519,8 @@ class EstimateOptions:
             A static bin seen frame after frame is then searched once. Used only with the search (see
             ``stop_early``).
         passes: network passes for this cloud (:attr:`PostprocessConfig.passes`, which None leaves in
-            force): resamplings of the cloud the network votes on, 1 to 16. One pass halves a tracked pick
-            request's time and found its part as correctly on 12 mixed test bins, but it finds fewer parts
-            of a whole frame (``benchmarks/model/README.md``).
+            force): resamplings of the cloud the network votes on, 1 to 16. One pass suits a tracked pick
+            request (about half its time); a whole frame loses parts with it (``docs/tuning.md``).
     """
 
     roi: Any = None
@@ -595,6 +585,9 @@ class Instance:
         refinement: :class:`Refinement`.
         track: :class:`Track` for a pose carried over from an earlier frame (:attr:`EstimateOptions.priors`);
             None for a pose found in this frame.
+        members: the rows of the network's outputs (sampled points) that voted for the instance, or None.
+        segment: ``(M_i, 3)`` the instance's share of the full-resolution cloud (each point labelled as its
+            nearest sampled point, :func:`~slprnet.pipeline.rotation_stage.instance_segments`), or None.
     """
 
     class_name: str
@@ -606,6 +599,8 @@ class Instance:
     support: int
     refinement: Refinement = NO_REFINEMENT
     track: Track | None = None
+    members: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    segment: np.ndarray | None = dataclasses.field(default=None, repr=False)
 
     @property
     def tracked(self) -> bool:

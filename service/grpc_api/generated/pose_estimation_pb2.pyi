@@ -243,7 +243,7 @@ class ClassInfo(_message.Message):
     def __init__(self, index: _Optional[int] = ..., name: _Optional[str] = ..., symmetry: _Optional[str] = ..., diameter_m: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "units", "n_points", "k", "config_hash", "classes", "default_roi")
+    __slots__ = ("name", "version", "units", "n_points", "k", "config_hash", "classes", "default_roi", "rotation_stage")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     UNITS_FIELD_NUMBER: _ClassVar[int]
@@ -252,6 +252,7 @@ class ModelInfo(_message.Message):
     CONFIG_HASH_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_ROI_FIELD_NUMBER: _ClassVar[int]
+    ROTATION_STAGE_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     units: str
@@ -260,4 +261,17 @@ class ModelInfo(_message.Message):
     config_hash: str
     classes: _containers.RepeatedCompositeFieldContainer[ClassInfo]
     default_roi: Box
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., default_roi: _Optional[_Union[Box, _Mapping]] = ...) -> None: ...
+    rotation_stage: RotationStage
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., default_roi: _Optional[_Union[Box, _Mapping]] = ..., rotation_stage: _Optional[_Union[RotationStage, _Mapping]] = ...) -> None: ...
+
+class RotationStage(_message.Message):
+    __slots__ = ("version", "grid_size", "crop_points", "hypotheses")
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    GRID_SIZE_FIELD_NUMBER: _ClassVar[int]
+    CROP_POINTS_FIELD_NUMBER: _ClassVar[int]
+    HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
+    version: str
+    grid_size: int
+    crop_points: int
+    hypotheses: int
+    def __init__(self, version: _Optional[str] = ..., grid_size: _Optional[int] = ..., crop_points: _Optional[int] = ..., hypotheses: _Optional[int] = ...) -> None: ...

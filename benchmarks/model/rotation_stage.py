@@ -1,0 +1,115 @@
+"""Rotation error per class of the rotation stage on the first stage's own segments, beside the first
+stage's per-instance rotation (the per-point head's, averaged over the instance's votes).
+
+    python benchmarks/model/rotation_stage.py [--model model_export/artifacts/slprnet.onnx]
+        [--data data/test_single --data data/test_mixed] [--limit N] [--max-occlusion 0.5]
+        [--out benchmarks/out/rotation_stage/report.json]
+
+The served path exactly: each bin goes through the model's :class:`~slprnet.pipeline.estimator.PoseEstimator`
+(network and clustering, no ICP), each detected instance's segment through the rotation stage
+(:meth:`PoseEstimator.hypotheses`). A detection counts when the ground-truth instance most of its segment's
+points belong to has the detected class, covers at least half of the segment and is visible (occlusion at
+most ``--max-occlusion``). Errors are symmetry-aware (``slprnet.geometry.symmetry.rotation_error_deg``: the
+smallest angle over the class's group, the axis angle for revolution objects). Reported per class: median
+and share within 30 degrees of the top-1 hypothesis, share with any hypothesis within 30 degrees, and the
+same for the first stage's rotation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slprnet.evaluation.detectors import default_model_path, load_estimator
+from slprnet.geometry.symmetry import rotation_error_deg
+from slprnet.pipeline.types import EstimateOptions
+from slprnet.scenes.container import dataset_bin_roi
+from slprnet.scenes.shard import load_dataset
+from slprnet.training.rotation_crops import match_segment
+
+
+def _summary(errors: list[float]) -> dict[str, float]:
+    e = np.asarray(errors, dtype=np.float64)
+    if len(e) == 0:
+        return {}
+    return {"median_deg": float(np.median(e)), "within_30": float(np.mean(e < 30.0))}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=default_model_path())
+    parser.add_argument("--data", type=Path, action="append", default=None)
+    parser.add_argument("--limit", type=int, default=None, help="first N bins of each dataset")
+    parser.add_argument("--max-occlusion", type=float, default=0.5)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/out/rotation_stage/report.json"))
+    args = parser.parse_args()
+    datasets = args.data or [Path("data/test_single"), Path("data/test_mixed")]
+    estimator = load_estimator(args.model, threads=args.threads)
+    if estimator.rotation_stage is None:
+        raise SystemExit(f"{args.model} has no rotation stage beside it")
+    names = list(estimator.model_info.class_names)
+    rows: dict[str, dict[str, list[float]]] = {n: {"top1": [], "any": [], "first": []} for n in names}
+    detections = matched = 0
+    stage_ms: list[float] = []
+    for root in datasets:
+        ds = load_dataset(root)
+        scene_names = list(ds.object_names)
+        roi = dataset_bin_roi(ds.manifest)
+        n = len(ds) if args.limit is None else min(args.limit, len(ds))
+        for s in range(n):
+            a = ds.read_arrays(s, ("points", "instance_id", "inst_R", "inst_class", "inst_occlusion"))
+            pts = a["points"].astype(np.float64)
+            result = estimator.estimate(pts.astype(np.float32), EstimateOptions(icp=False, roi=roi))
+            start = time.perf_counter()
+            hyps = estimator.hypotheses(result.instances, None)
+            stage_ms.append((time.perf_counter() - start) * 1000.0)
+            tree = cKDTree(pts)
+            for inst, per_class in zip(result.instances, hyps, strict=True):
+                detections += 1
+                if per_class is None or inst.segment is None:
+                    continue
+                j, purity = match_segment(inst.segment, tree, a["instance_id"])
+                if j < 0 or purity < 0.5 or a["inst_occlusion"][j] > args.max_occlusion:
+                    continue
+                if scene_names[int(a["inst_class"][j]) - 1] != inst.class_name:
+                    continue
+                matched += 1
+                symmetry = estimator.classes[inst.class_index - 1].symmetry
+                truth = a["inst_R"][j]
+                errs = [rotation_error_deg(R, truth, symmetry) for R in per_class[inst.class_index]]
+                row = rows[inst.class_name]
+                row["top1"].append(errs[0])
+                row["any"].append(min(errs))
+                row["first"].append(rotation_error_deg(inst.R, truth, symmetry))
+    report = {
+        "model": str(args.model),
+        "datasets": [str(d) for d in datasets],
+        "limit": args.limit,
+        "max_occlusion": args.max_occlusion,
+        "hypotheses": estimator.config.hypotheses,
+        "detections": detections,
+        "matched_visible": matched,
+        "stage_ms_per_bin_median": float(np.median(stage_ms)) if stage_ms else None,
+        "classes": {
+            name: {
+                "instances": len(r["top1"]),
+                "stage_top1": _summary(r["top1"]),
+                "stage_any_within_30": float(np.mean(np.asarray(r["any"]) < 30.0)) if r["any"] else None,
+                "first_stage": _summary(r["first"]),
+            }
+            for name, r in rows.items()
+        },
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,229 @@
+"""Export of the rotation stage: ``slprnet_rotation.onnx`` beside the first stage's graph.
+
+The graph takes a batch of crops (``crop_points [M, P, 3]``, ``crop_view [M, 3]``, ``crop_class [M]``,
+dynamic ``M``) and gives ``rotation_logits [M, G]`` (:mod:`slprnet.pipeline.rotation_stage`). Its
+``metadata_props`` name the classes (the first stage's, in its order: the two are one model), ``G``,
+``P``, the version and the training provenance. The parity check runs torch and onnxruntime on stored
+crops and compares the logits and the top-1 grid rotation; the file is written to a temporary name and
+renamed only once the check passed, so a failed export leaves nothing that looks valid.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import logging
+import os
+import warnings
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+
+from model_export.metadata import get_metadata, set_metadata
+from slprnet.pipeline.rotation_stage import INPUT_NAMES, OUTPUT_NAME, STAGE_FILENAME, OnnxRotationNetwork
+from slprnet.training.rotation_crops import CropSet
+from slprnet.training.rotation_loop import (
+    RotationTrainConfig,
+    load_stage_checkpoint,
+    make_batch,
+    network_from_checkpoint,
+)
+
+OPSET = 18
+# Relative tolerance of the logits against their range; the top-1 rotation must agree on nearly all crops
+# (ties between two neighbouring grid rotations can swap under float rounding).
+LOGIT_RTOL = 1e-3
+TOP1_AGREEMENT = 0.995
+
+
+class RotationExportError(Exception):
+    """The exporter failed or the parity check did not pass."""
+
+
+def _trace(net: torch.nn.Module, config: RotationTrainConfig, num_classes: int) -> onnx.ModelProto:
+    m = torch.export.Dim("crops", min=1, max=65536)
+    example = (
+        torch.zeros(3, config.crop_points, 3),
+        torch.nn.functional.normalize(torch.ones(3, 3), dim=1),
+        torch.ones(3, dtype=torch.int64).clamp_max(num_classes),
+    )
+    log = io.StringIO()
+    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch._dynamo", "torch.export")]
+    levels = [lg.level for lg in loggers]
+    try:
+        for lg in loggers:
+            lg.setLevel(logging.ERROR)
+        with contextlib.redirect_stdout(log), warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")
+            program = torch.onnx.export(
+                net,
+                example,
+                dynamo=True,
+                input_names=list(INPUT_NAMES),
+                output_names=[OUTPUT_NAME],
+                dynamic_shapes=({0: m}, {0: m}, {0: m}),
+                opset_version=OPSET,
+                optimize=True,
+                verbose=False,
+            )
+    except Exception as exc:  # the exporter raises many internal error types
+        raise RotationExportError(
+            f"torch.onnx.export failed: {type(exc).__name__}: {exc}\n{log.getvalue()[-1500:]}"
+        ) from None
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+    if program is None:
+        raise RotationExportError("torch.onnx.export returned no program")
+    return program.model_proto
+
+
+def parity(
+    net: torch.nn.Module, onnx_path: Path, crops: CropSet, config: RotationTrainConfig, limit: int = 2048
+) -> dict[str, Any]:
+    """Torch against onnxruntime on up to ``limit`` stored crops: the largest logit difference relative to
+    the logits' range, and the share of crops whose top-1 grid rotation agrees."""
+    runtime = OnnxRotationNetwork(onnx_path)
+    idx = np.arange(min(limit, len(crops)))
+    batch = make_batch(crops, idx, config.crop_points, np.random.default_rng(0), False, 0.0)
+    with torch.no_grad():
+        want = net(batch["points"], batch["view"], batch["classes"]).numpy()
+    got = runtime(batch["points"].numpy(), batch["view"].numpy(), batch["classes"].numpy())
+    scale = float(np.ptp(want)) or 1.0
+    return {
+        "crops": len(idx),
+        "max_rel_diff": float(np.abs(got - want).max() / scale),
+        "top1_agreement": float(np.mean(got.argmax(1) == want.argmax(1))),
+    }
+
+
+def export_rotation_stage(
+    checkpoint: str | os.PathLike[str],
+    first_stage: str | os.PathLike[str],
+    check_crops: str | os.PathLike[str],
+    version: str | None = None,
+    overwrite: bool = False,
+    card_context: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Export a trained stage beside the first stage's graph ``first_stage`` (as ``slprnet_rotation.onnx``,
+    which :func:`slprnet.pipeline.loading.load_model` finds there).
+
+    The first stage's model card (``<stem>.card.json`` beside it), when there is one, gets the stage's
+    section (:func:`card_section`) with ``card_context`` (training summary, crop counts, reports).
+
+    Returns:
+        The export record (path, sha256, parity, metadata), which the model card carries.
+
+    Raises:
+        FileNotFoundError: no checkpoint, first stage or crops.
+        FileExistsError: the stage exists and ``overwrite`` is false.
+        ValueError: the checkpoint's classes are not the first stage's.
+        RotationExportError: the exporter failed or parity did not pass.
+    """
+    first = Path(first_stage)
+    if not first.is_file():
+        raise FileNotFoundError(f"no first stage at {first}")
+    target = first.parent / STAGE_FILENAME
+    if target.exists() and not overwrite:
+        raise FileExistsError(f"{target} exists (pass overwrite to replace it)")
+    payload = load_stage_checkpoint(checkpoint)
+    first_meta = get_metadata(onnx.load(str(first), load_external_data=False))
+    first_names = json.loads(first_meta["class_names"])
+    if list(payload["class_names"]) != list(first_names):
+        raise ValueError(
+            f"the stage's classes {payload['class_names']} are not the first stage's {first_names}"
+        )
+    config = RotationTrainConfig.from_dict(payload["config"])
+    net = network_from_checkpoint(payload)
+    proto = _trace(net, config, len(first_names))
+    metadata = {
+        "class_names": json.dumps(first_names),
+        "symmetries": json.dumps(payload["symmetries"]),
+        "grid_size": str(config.grid_size),
+        "crop_points": str(config.crop_points),
+        "grid": "super-Fibonacci (slprnet.geometry.rotations.super_fibonacci_rotations)",
+        "version": version or first_meta.get("version", ""),
+        "training_steps": str(int(payload["step"])),
+        "training_wall_s": str(round(float(payload["wall_s"]), 1)),
+        "config": json.dumps(payload["config"], sort_keys=True),
+        "torch_version": torch.__version__,
+        "exported_at": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "opset": str(OPSET),
+    }
+    set_metadata(proto, metadata)
+    tmp = target.with_name(target.name + ".partial")
+    try:
+        onnx.save(proto, str(tmp))
+        crops = CropSet.load(check_crops)
+        report = parity(net, tmp, crops, config)
+        if report["max_rel_diff"] > LOGIT_RTOL or report["top1_agreement"] < TOP1_AGREEMENT:
+            raise RotationExportError(f"parity failed: {report}")
+        os.replace(tmp, target)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    digest = hashlib.sha256(target.read_bytes()).hexdigest()
+    record = {
+        "path": str(target),
+        "file": target.name,
+        "sha256": digest,
+        "bytes": target.stat().st_size,
+        "parity": report,
+        "metadata": metadata,
+    }
+    card = first.with_name(f"{first.stem}.card.json")
+    if card.is_file():
+        data = json.loads(card.read_text())
+        data["rotation_stage"] = card_section(record, payload, card_context or {})
+        tmp_card = card.with_name(card.name + ".partial")
+        tmp_card.write_text(json.dumps(data, indent=2) + "\n")
+        os.replace(tmp_card, card)
+        record["card"] = str(card)
+    return record
+
+
+# The parts of an evaluation report the card keeps per split.
+_EVAL_KEYS = (
+    "dataset",
+    "scenes",
+    "mean_ap",
+    "objects",
+    "seconds_per_scene",
+    "seconds_per_scene_mean",
+    "occlusion",
+)
+
+
+def card_section(record: dict[str, Any], payload: dict[str, Any], context: dict[str, Any]) -> dict[str, Any]:
+    """The model card's ``rotation_stage`` section: the file, its interface and metadata, the parity check,
+    the training (config, steps, wall time, crops) and, when given, the stage's rotation error per class
+    (``benchmarks/model/rotation_stage.py``) and the AP of the served pipeline per test split."""
+    section: dict[str, Any] = {
+        "file": record["file"],
+        "sha256": record["sha256"],
+        "bytes": record["bytes"],
+        "inputs": {
+            "crop_points": "float32 [M, P, 3]",
+            "crop_view": "float32 [M, 3]",
+            "crop_class": "int64 [M]",
+        },
+        "outputs": {OUTPUT_NAME: "float32 [M, G]"},
+        "metadata": record["metadata"],
+        "parity": record["parity"],
+        "training": {
+            "config": payload["config"],
+            "steps": int(payload["step"]),
+            "wall_time_s": round(float(payload["wall_s"]), 1),
+            "summary": context.get("train_summary"),
+            "crops": context.get("crops_summary"),
+        },
+        "rotation_error": context.get("stage_report"),
+        "evaluations": [{k: report.get(k) for k in _EVAL_KEYS} for report in context.get("eval_reports", [])],
+    }
+    return section

@@ -1,0 +1,203 @@
+"""``slprnet rotation``: the per-instance rotation stage (crops, training, export).
+
+    slprnet rotation crops  --data DIR [--data DIR ...] --model slprnet.onnx --out crops.npz [--true-only]
+    slprnet rotation train  --train crops.npz [--train ...] --val crops.npz --out RUN [--config FILE]
+                            [--resume] [--minutes M] [--threads N]
+    slprnet rotation export --checkpoint RUN/checkpoints/last.pt --model slprnet.onnx --check-crops crops.npz
+
+``crops`` runs the first stage (the ONNX model, network and clustering) over every scene to get the
+segments the stage sees at inference, beside the true ones. ``export`` writes ``slprnet_rotation.onnx``
+beside the first stage's graph, checked against torch on the given crops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from slprnet.cli.errors import CliError
+
+
+def register(parser: argparse.ArgumentParser) -> None:
+    """Add the subcommands of ``slprnet rotation``."""
+    sub = parser.add_subparsers(dest="rotation_command", metavar="STEP", required=True)
+
+    crops = sub.add_parser("crops", help="per-instance crops (true and first-stage segments) of datasets")
+    crops.add_argument("--data", required=True, type=Path, action="append", help="dataset dir (repeatable)")
+    crops.add_argument("--model", required=True, type=Path, help="the first stage's ONNX graph")
+    crops.add_argument("--out", required=True, type=Path, help="crop file (.npz)")
+    crops.add_argument("--true-only", action="store_true", help="no first-stage segments")
+    crops.add_argument("--limit", type=int, default=None, help="first N scenes of each dataset")
+    crops.add_argument("--threads", type=int, default=1, help="CPU threads (default 1)")
+    crops.add_argument("--seed", type=int, default=0)
+    crops.add_argument("--no-progress", action="store_true")
+    crops.set_defaults(handler=_crops)
+
+    train = sub.add_parser("train", help="train the stage on crop files")
+    train.add_argument("--train", required=True, type=Path, action="append", help="crop file (repeatable)")
+    train.add_argument("--val", type=Path, default=None, help="validation crop file")
+    train.add_argument("--out", required=True, type=Path, help="run directory")
+    train.add_argument("--config", type=Path, default=None, help="JSON of RotationTrainConfig fields")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--minutes", type=float, default=None, help="stop this invocation after M minutes")
+    train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    train.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (default cpu)")
+    train.add_argument("--quiet", action="store_true", help="no progress lines")
+    train.set_defaults(handler=_train)
+
+    export = sub.add_parser("export", help="export a trained stage to ONNX beside the first stage")
+    export.add_argument("--checkpoint", required=True, type=Path)
+    export.add_argument(
+        "--model", required=True, type=Path, help="the first stage's graph (the stage is written beside it)"
+    )
+    export.add_argument("--check-crops", required=True, type=Path, help="crops for the parity check")
+    export.add_argument("--version", default=None, help="version string (default: the first stage's)")
+    export.add_argument("--overwrite", action="store_true")
+    export.add_argument(
+        "--train-summary", type=Path, default=None, help="`rotation train` output, for the card"
+    )
+    export.add_argument(
+        "--crops-summary", type=Path, default=None, help="`rotation crops` output, for the card"
+    )
+    export.add_argument(
+        "--stage-report",
+        type=Path,
+        default=None,
+        help="benchmarks/model/rotation_stage.py report, for the card",
+    )
+    export.add_argument(
+        "--eval-report",
+        type=Path,
+        action="append",
+        default=[],
+        help="`slprnet eval` report.json (repeatable)",
+    )
+    export.set_defaults(handler=_export)
+
+
+def _crops(args: argparse.Namespace) -> int:
+    from slprnet.evaluation.detectors import load_estimator
+    from slprnet.training.rotation_crops import CropSet, build_crops
+
+    try:
+        estimator = load_estimator(args.model, threads=args.threads)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    names = list(estimator.model_info.class_names)
+    symmetries = list(estimator.model_info.symmetries)
+    diameters = [spec.diameter_m for spec in estimator.classes]
+    parts = []
+    for k, root in enumerate(args.data):
+        if not (root / "manifest.json").is_file():
+            raise CliError(f"{root} is not a scene dataset (no manifest.json)")
+
+        def progress(done: int, total: int, root: Path = root) -> None:
+            if not args.no_progress and (done % 25 == 0 or done == total):
+                print(f"{root}: {done}/{total} scenes", file=sys.stderr, flush=True)
+
+        parts.append(
+            build_crops(
+                root,
+                names,
+                symmetries,
+                diameters,
+                None if args.true_only else estimator,
+                seed=args.seed + k,
+                limit=args.limit,
+                progress=progress,
+            )
+        )
+    crops = CropSet.concatenate(parts)
+    crops.save(args.out)
+    predicted = int(crops.arrays["predicted"].sum())
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "crops": len(crops),
+                "predicted": predicted,
+                "true": len(crops) - predicted,
+            }
+        )
+    )
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from slprnet.training.rotation_crops import CropSet
+    from slprnet.training.rotation_loop import (
+        RotationTrainConfig,
+        load_stage_checkpoint,
+        train_rotation_stage,
+    )
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        train = CropSet.concatenate([CropSet.load(p) for p in args.train])
+        val = CropSet.load(args.val) if args.val else None
+        if args.resume:
+            config = RotationTrainConfig.from_dict(
+                load_stage_checkpoint(args.out / "checkpoints" / "last.pt")["config"]
+            )
+        elif args.config:
+            config = RotationTrainConfig.from_dict(json.loads(args.config.read_text()))
+        else:
+            config = RotationTrainConfig()
+    except (OSError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+    def log(record: dict[str, Any]) -> None:
+        if args.quiet:
+            return
+        line = f"step {record['step']}/{config.steps} loss {record['loss']:.3f} {record['wall_s']:.0f} s"
+        if "val" in record:
+            line += " | " + ", ".join(
+                f"{n} {v['median_deg']:.1f} deg {100 * v['within_30']:.0f}%" for n, v in record["val"].items()
+            )
+        print(line, file=sys.stderr, flush=True)
+
+    try:
+        summary = train_rotation_stage(
+            train, val, args.out, config, args.resume, args.minutes, log, device=args.device
+        )
+    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(summary))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from model_export.rotation_stage import RotationExportError, export_rotation_stage
+
+    def read(path: Path | None) -> Any:
+        if path is None:
+            return None
+        try:
+            return json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise CliError(f"cannot read {path}: {exc}") from None
+
+    context = {
+        "train_summary": read(args.train_summary),
+        "crops_summary": read(args.crops_summary),
+        "stage_report": read(args.stage_report),
+        "eval_reports": [read(p) for p in args.eval_report],
+    }
+    try:
+        result = export_rotation_stage(
+            args.checkpoint,
+            args.model,
+            args.check_crops,
+            version=args.version,
+            overwrite=args.overwrite,
+            card_context=context,
+        )
+    except (FileNotFoundError, FileExistsError, ValueError, RotationExportError) as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(result))
+    return 0

@@ -1,0 +1,82 @@
+"""One model from its path: the first stage's ONNX graph and, beside it, the rotation stage.
+
+A model is a folder's ``slprnet.onnx`` (or any ``.onnx`` first stage) plus, when present,
+``slprnet_rotation.onnx`` in the same folder (:data:`~slprnet.pipeline.rotation_stage.STAGE_FILENAME`);
+the service, the evaluation and the benchmarks all build their estimator here, so they see the same model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from slprnet.pipeline.estimator import PoseEstimator
+from slprnet.pipeline.onnx_runner import ModelLoadError, OnnxRunner
+from slprnet.pipeline.rotation_stage import STAGE_FILENAME, RotationStage, load_rotation_stage
+from slprnet.pipeline.types import ModelInfo, PostprocessConfig
+
+if TYPE_CHECKING:
+    from slprnet.objects.catalog import ObjectSpec
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """The two stages of one model: ``runner`` and ``info`` of the first, ``rotation_stage`` or None."""
+
+    path: Path
+    runner: OnnxRunner
+    info: ModelInfo
+    rotation_stage: RotationStage | None
+
+    @property
+    def rotation_stage_path(self) -> Path | None:
+        return self.path.parent / STAGE_FILENAME if self.rotation_stage is not None else None
+
+
+def load_model(
+    path: str | Path, intra_op_threads: int = 1, inter_op_threads: int = 1, rotation_stage: bool = True
+) -> LoadedModel:
+    """The model at ``path`` (the first stage's ``.onnx``) and its rotation stage when one lies beside it.
+
+    Args:
+        path: the first stage's graph.
+        intra_op_threads, inter_op_threads: onnxruntime threads of the first stage (the rotation stage's
+            batches are small: it takes ``intra_op_threads`` too).
+        rotation_stage: load the rotation stage when present (False: the first stage alone).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ModelLoadError: either stage cannot be used (corrupt, wrong interface, other classes).
+    """
+    model_path = Path(path)
+    runner = OnnxRunner(model_path, intra_op_threads, inter_op_threads)
+    info = runner.model_info()
+    stage = None
+    stage_path = model_path.parent / STAGE_FILENAME
+    if rotation_stage and stage_path.is_file():
+        try:
+            stage = load_rotation_stage(stage_path, info.class_names, intra_op_threads)
+        except ValueError as exc:
+            raise ModelLoadError(f"rotation stage {stage_path}: {exc}") from None
+    return LoadedModel(model_path, runner, info, stage)
+
+
+def build_estimator(
+    model: LoadedModel,
+    objects: Mapping[str, ObjectSpec] | Sequence[ObjectSpec],
+    config: PostprocessConfig | None = None,
+    workers: int = 0,
+    default_roi: Any = "model",
+) -> PoseEstimator:
+    """The :class:`PoseEstimator` of a loaded model (see its arguments)."""
+    return PoseEstimator(
+        model.runner,
+        model.info,
+        objects,
+        config,
+        workers=workers,
+        default_roi=default_roi,
+        rotation_stage=model.rotation_stage,
+    )
