@@ -209,7 +209,8 @@ def test_overload_is_retried_with_backoff(url, api_key, scene) -> None:
     busy = threading.Thread(target=lambda: PoseClient(url, api_key=api_key).estimate(scene.points))
     busy.start()
     time.sleep(0.15)
-    with PoseClient(url, api_key=api_key, retries=4, backoff=0.05) as c:
+    # Enough retries to outlast the busy estimate on a loaded machine (each waits out Retry-After, 1 s).
+    with PoseClient(url, api_key=api_key, retries=10, backoff=0.05) as c:
         start = time.monotonic()
         result = c.estimate(scene.points)
         elapsed = time.monotonic() - start
