@@ -151,6 +151,26 @@ class ExportGraph(torch.nn.Module):
         return tuple(out[name] for name in OUTPUT_NAMES)
 
 
+def quiet_onnx_export(module: torch.nn.Module, args: tuple[Any, ...], **options: Any) -> Any:
+    """``torch.onnx.export(dynamo=True, optimize=True)`` with the exporter's log and warnings held back
+    (shown only in the :class:`ExportError` of a failed export); returns its program or None."""
+    log = io.StringIO()
+    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch._dynamo", "torch.export")]
+    levels = [lg.level for lg in loggers]
+    try:
+        for lg in loggers:
+            lg.setLevel(logging.ERROR)
+        with contextlib.redirect_stdout(log), warnings.catch_warnings(), torch.no_grad():
+            warnings.simplefilter("ignore")
+            return torch.onnx.export(module, args, dynamo=True, optimize=True, verbose=False, **options)
+    except Exception as exc:  # the exporter raises many internal error types
+        tail = log.getvalue()[-1500:]
+        raise ExportError(f"torch.onnx.export failed: {type(exc).__name__}: {exc}\n{tail}") from None
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
 def trace_to_onnx(
     model: SLPRNet, opset: int = DEFAULT_OPSET, optimize: bool = True
 ) -> tuple[onnx.ModelProto, OptimizeReport]:
@@ -175,31 +195,14 @@ def trace_to_onnx(
     example = torch.from_numpy(np.stack(synthetic_clouds(2, n, seed=1)[:2]))
     graph = ExportGraph(model.eval()).eval()
     batch = torch.export.Dim("batch", min=1, max=4096)
-    log = io.StringIO()
-    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch._dynamo", "torch.export")]
-    levels = [lg.level for lg in loggers]
-    try:
-        for lg in loggers:
-            lg.setLevel(logging.ERROR)
-        with contextlib.redirect_stdout(log), warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")
-            program = torch.onnx.export(
-                graph,
-                (example,),
-                dynamo=True,
-                input_names=["points"],
-                output_names=list(OUTPUT_NAMES),
-                dynamic_shapes={"points": {0: batch}},
-                opset_version=opset,
-                optimize=True,
-                verbose=False,
-            )
-    except Exception as exc:  # the exporter raises many internal error types
-        tail = log.getvalue()[-1500:]
-        raise ExportError(f"torch.onnx.export failed: {type(exc).__name__}: {exc}\n{tail}") from None
-    finally:
-        for lg, level in zip(loggers, levels, strict=True):
-            lg.setLevel(level)
+    program = quiet_onnx_export(
+        graph,
+        (example,),
+        input_names=["points"],
+        output_names=list(OUTPUT_NAMES),
+        dynamic_shapes={"points": {0: batch}},
+        opset_version=opset,
+    )
     if program is None:
         raise ExportError("torch.onnx.export returned no program")
     proto = program.model_proto

@@ -10,13 +10,9 @@ renamed only once the check passed, so a failed export leaves nothing that looks
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import io
 import json
-import logging
 import os
-import warnings
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -25,6 +21,7 @@ import numpy as np
 import onnx
 import torch
 
+from model_export.export import ExportError, quiet_onnx_export
 from model_export.metadata import get_metadata, set_metadata
 from slprnet.pipeline.rotation_stage import INPUT_NAMES, OUTPUT_NAME, STAGE_FILENAME, OnnxRotationNetwork
 from slprnet.training.rotation_crops import CropSet
@@ -53,32 +50,17 @@ def _trace(net: torch.nn.Module, config: RotationTrainConfig, num_classes: int) 
         torch.nn.functional.normalize(torch.ones(3, 3), dim=1),
         torch.ones(3, dtype=torch.int64).clamp_max(num_classes),
     )
-    log = io.StringIO()
-    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch._dynamo", "torch.export")]
-    levels = [lg.level for lg in loggers]
     try:
-        for lg in loggers:
-            lg.setLevel(logging.ERROR)
-        with contextlib.redirect_stdout(log), warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")
-            program = torch.onnx.export(
-                net,
-                example,
-                dynamo=True,
-                input_names=list(INPUT_NAMES),
-                output_names=[OUTPUT_NAME],
-                dynamic_shapes=({0: m}, {0: m}, {0: m}),
-                opset_version=OPSET,
-                optimize=True,
-                verbose=False,
-            )
-    except Exception as exc:  # the exporter raises many internal error types
-        raise RotationExportError(
-            f"torch.onnx.export failed: {type(exc).__name__}: {exc}\n{log.getvalue()[-1500:]}"
-        ) from None
-    finally:
-        for lg, level in zip(loggers, levels, strict=True):
-            lg.setLevel(level)
+        program = quiet_onnx_export(
+            net,
+            example,
+            input_names=list(INPUT_NAMES),
+            output_names=[OUTPUT_NAME],
+            dynamic_shapes=({0: m}, {0: m}, {0: m}),
+            opset_version=OPSET,
+        )
+    except ExportError as exc:
+        raise RotationExportError(str(exc)) from None
     if program is None:
         raise RotationExportError("torch.onnx.export returned no program")
     return program.model_proto
