@@ -1,6 +1,6 @@
 """The ``metadata_props`` of an exported SLPRNet ONNX model.
 
-The keys the serving side requires are those of :meth:`slprnet.pipeline.types.ModelInfo.to_metadata`
+The keys the serving side requires are those of :meth:`slprnet.pipeline.model_info.ModelInfo.to_metadata`
 (docs/ARCHITECTURE.md, "ONNX metadata"); this module builds a :class:`ModelInfo` from a checkpoint and
 writes exactly that dictionary, plus provenance keys the pipeline ignores (:data:`EXTRA_KEYS`). All
 values are strings; lists and numbers inside them are JSON.
@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import onnx
 
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
-from slprnet.pipeline.types import ModelInfo
+from slprnet.pipeline.model_info import ModelInfo
 
 if TYPE_CHECKING:
     from slprnet.network.checkpoint import Checkpoint

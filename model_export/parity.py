@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from slprnet.geometry.symmetry import parse_symmetry
-from slprnet.pipeline.types import ModelInfo
+from slprnet.pipeline.model_info import ModelInfo
 
 if TYPE_CHECKING:
     from slprnet.network.checkpoint import Checkpoint

@@ -123,7 +123,7 @@ def write_repository(
     Raises:
         TritonError: bad name, existing target, or a model without the metadata.
     """
-    from slprnet.pipeline.types import ModelInfo
+    from slprnet.pipeline.model_info import ModelInfo
 
     model = onnx.load(str(onnx_path), load_external_data=False)
     meta = {p.key: p.value for p in model.metadata_props}

@@ -14,9 +14,10 @@ from typing import Literal
 from pydantic import Field, PositiveFloat, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.parallel import available_cpus
 from slprnet.pipeline.preprocess import roi_tuple
-from slprnet.pipeline.types import MAX_PASSES, IcpConfig, PostprocessConfig
+from slprnet.pipeline.types import MAX_PASSES
 
 SHIPPED_MODEL = "artifacts/slprnet.onnx"
 MB = 1024 * 1024
@@ -103,17 +104,17 @@ class Settings(BaseSettings):
         pose_track_distance_factors: the ICP stages (correspondence distance x diameter, a JSON list in
             the environment: ``SLPRNET_POSE_TRACK_DISTANCE_FACTORS='[0.2, 0.1, 0.05]'``) that refine a
             tracked part's pose from the last frame's (:attr:`IcpConfig.track_distance_factors
-            <slprnet.pipeline.types.IcpConfig.track_distance_factors>`): the last stage alone by default;
+            <slprnet.pipeline.config.IcpConfig.track_distance_factors>`): the last stage alone by default;
             a cell whose parts get nudged between frames by more than a centimetre can give the coarse
             stages back, each a generalized ICP per tracked part.
         pose_track_verify_ratio: a tracked part whose earlier pose, unmoved, scores at least this fraction
             of its searched score in the new frame is kept without ICP (:attr:`PostprocessConfig.
-            track_verify_ratio <slprnet.pipeline.types.PostprocessConfig.track_verify_ratio>`; 0 refines
+            track_verify_ratio <slprnet.pipeline.config.PostprocessConfig.track_verify_ratio>`; 0 refines
             every tracked part).
         pose_rotation_stage: use the model's rotation stage (``slprnet_rotation.onnx`` beside the model)
             when it has one: the pose search starts from its hypotheses; false searches uniform starts.
         pose_hypotheses: rotation-stage hypotheses per part and class (:attr:`PostprocessConfig.hypotheses
-            <slprnet.pipeline.types.PostprocessConfig.hypotheses>`).
+            <slprnet.pipeline.config.PostprocessConfig.hypotheses>`).
         pose_fallback_score: a part whose best pose from the hypotheses scores below this is searched
             again from ``pose_search_starts`` uniform starts (0: never).
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the

@@ -30,7 +30,8 @@ import numpy as np
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.evaluation.runner import THRESHOLD_FACTOR, objects_of_dataset
 from slprnet.geometry.pose_distance import pose_distance_matrix
-from slprnet.pipeline.types import EstimateOptions, Instance, PostprocessConfig
+from slprnet.pipeline.config import PostprocessConfig
+from slprnet.pipeline.types import EstimateOptions, Instance
 from slprnet.scenes.shard import Scene, load_dataset
 
 

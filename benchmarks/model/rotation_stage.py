@@ -7,10 +7,11 @@ stage's per-instance rotation (the per-point head's, averaged over the instance'
 
 The served path exactly: each bin goes through the model's :class:`~slprnet.pipeline.estimator.PoseEstimator`
 (network and clustering, no ICP), each detected instance's segment through the rotation stage
-(:meth:`PoseEstimator.hypotheses`). A detection counts when the ground-truth instance most of its segment's
-points belong to has the detected class, covers at least half of the segment and is visible (occlusion at
-most ``--max-occlusion``). Errors are symmetry-aware (``slprnet.geometry.symmetry.rotation_error_deg``: the
-smallest angle over the class's group, the axis angle for revolution objects). Reported per class: median
+(:meth:`slprnet.pipeline.search.PoseSearch.hypotheses`). A detection counts when the ground-truth instance
+most of its segment's points belong to has the detected class, covers at least half of the segment and is
+visible (occlusion at most ``--max-occlusion``). Errors are symmetry-aware
+(``slprnet.geometry.symmetry.rotation_error_deg``: the smallest angle over the class's group, the axis angle
+for revolution objects). Reported per class: median
 and share within 30 degrees of the top-1 hypothesis, share with any hypothesis within 30 degrees, and the
 same for the first stage's rotation.
 """
@@ -67,7 +68,7 @@ def main() -> None:
             pts = a["points"].astype(np.float64)
             result = estimator.estimate(pts.astype(np.float32), EstimateOptions(icp=False, roi=roi))
             start = time.perf_counter()
-            hyps = estimator.hypotheses(result.instances, None)
+            hyps = estimator.search.hypotheses(result.instances, None)
             stage_ms.append((time.perf_counter() - start) * 1000.0)
             tree = cKDTree(pts)
             for inst, per_class in zip(result.instances, hyps, strict=True):

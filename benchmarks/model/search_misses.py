@@ -2,7 +2,7 @@
 
 For every visible instance (occlusion <= 0.5) of the first ``--scenes`` bins that the shipped model does not
 find (no detection of its class within the Siléane threshold), the depth test (``slprnet.pipeline.
-hypotheses.depth_support``, the score the search ranks by) of the true pose is compared with that of the
+depth_test.depth_support``, the score the search ranks by) of the true pose is compared with that of the
 nearest detection of its class within half a diameter:
 
 - ``search did not reach the true pose``: the true pose scores higher — more or better search would find it;
@@ -31,8 +31,8 @@ from slprnet.evaluation.runner import MAX_OCCLUSION, THRESHOLD_FACTOR, objects_o
 from slprnet.geometry.camera import depth_to_points
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.geometry.symmetry import rotation_error_deg
+from slprnet.pipeline.depth_test import RayIndex, depth_support
 from slprnet.pipeline.estimator import EstimateOptions
-from slprnet.pipeline.hypotheses import RayIndex, depth_support
 from slprnet.pipeline.refine import SceneCloud
 from slprnet.scenes.shard import load_dataset
 

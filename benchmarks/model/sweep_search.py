@@ -23,7 +23,7 @@ from pathlib import Path
 
 from slprnet.evaluation.detectors import SlprnetDetector, default_model_path, load_estimator
 from slprnet.evaluation.runner import evaluate
-from slprnet.pipeline.types import IcpConfig, PostprocessConfig
+from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.scenes.shard import load_dataset
 
 

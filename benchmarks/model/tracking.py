@@ -37,7 +37,8 @@ from pick_requests import correct
 
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.evaluation.runner import Detection, evaluate, objects_of_dataset
-from slprnet.pipeline.types import EstimateOptions, EstimateResult, IcpConfig, PosePrior, PostprocessConfig
+from slprnet.pipeline.config import IcpConfig, PostprocessConfig
+from slprnet.pipeline.types import EstimateOptions, EstimateResult, PosePrior
 from slprnet.scenes.shard import Scene, load_dataset
 
 PICK = {"max_instances": 1, "min_score": 0.5, "stop_early": True}

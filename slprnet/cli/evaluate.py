@@ -78,7 +78,7 @@ def register(parser: argparse.ArgumentParser) -> None:
 def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
     if args.method == "slprnet":
         from slprnet.evaluation.detectors import SlprnetDetector, default_model_path, load_estimator
-        from slprnet.pipeline.types import IcpConfig, PostprocessConfig
+        from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 
         model = args.model or default_model_path()
         config = None

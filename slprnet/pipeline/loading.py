@@ -12,10 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from slprnet.pipeline.config import PostprocessConfig
 from slprnet.pipeline.estimator import PoseEstimator
+from slprnet.pipeline.model_info import ModelInfo
 from slprnet.pipeline.onnx_runner import ModelLoadError, OnnxRunner
 from slprnet.pipeline.rotation_stage import STAGE_FILENAME, RotationStage, load_rotation_stage
-from slprnet.pipeline.types import ModelInfo, PostprocessConfig
 
 if TYPE_CHECKING:
     from slprnet.objects.catalog import ObjectSpec

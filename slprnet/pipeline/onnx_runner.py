@@ -3,7 +3,7 @@
 Conventions: the model's single input is ``points`` float32 ``[B, N, 3]`` (camera frame, metres); its
 outputs are named as in docs/ARCHITECTURE.md ("Model outputs"). The model's ``metadata_props`` carry what
 the pipeline needs to know about it (docs/ARCHITECTURE.md, "ONNX metadata"), read by
-:meth:`OnnxRunner.model_info` into a :class:`~slprnet.pipeline.types.ModelInfo`.
+:meth:`OnnxRunner.model_info` into a :class:`~slprnet.pipeline.model_info.ModelInfo`.
 
 Thread counts are explicit: onnxruntime's default of one thread per core competes with the service's
 own worker threads, so the caller decides how the cores are shared.
@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from slprnet.pipeline.types import ModelInfo
+from slprnet.pipeline.model_info import ModelInfo
 
 INPUT_NAME = "points"
 

@@ -50,7 +50,8 @@ from scipy.spatial.transform import Rotation
 from slprnet.geometry.pose_distance import canonicalize_rotation
 from slprnet.geometry.rotations import geodesic_angle, project_to_rotation
 from slprnet.geometry.symmetry import Symmetry
-from slprnet.pipeline.types import Instance, PostprocessConfig
+from slprnet.pipeline.config import PostprocessConfig
+from slprnet.pipeline.types import Instance
 
 OUTPUT_KEYS = ("sample_index", "class_logits", "center", "rotation", "visibility")
 

@@ -38,7 +38,8 @@ from scipy.spatial import cKDTree
 from slprnet.geometry.rotations import super_fibonacci_rotations
 from slprnet.geometry.symmetry import Symmetry, rotation_error_deg
 from slprnet.geometry.transforms import make_transform
-from slprnet.pipeline.types import IcpConfig, Refinement
+from slprnet.pipeline.config import IcpConfig
+from slprnet.pipeline.types import Refinement
 
 # IcpConfig.method -> Refinement.method.
 METHODS = {"generalized": "icp_generalized", "point_to_plane": "icp_point_to_plane"}

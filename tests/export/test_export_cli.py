@@ -228,7 +228,7 @@ def test_known_classes_filter_each_scene_by_its_manifest(exported: Exported, tmp
     import dataclasses
 
     from slprnet.evaluation.detectors import SlprnetDetector, load_estimator
-    from slprnet.pipeline.types import IcpConfig, PostprocessConfig
+    from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 
     config = PostprocessConfig(passes=1, icp=IcpConfig(search_starts=0))
     estimator = load_estimator(exported.onnx, threads=1, config=config)

@@ -134,5 +134,5 @@ def test_train_resume_export_and_serve(crops: Path, bins: Path, tmp_path: Path) 
     for inst in result.instances:
         assert inst.refinement.method != "none" and 0.0 <= inst.score <= 1.0
     detected = estimator.estimate(points, EstimateOptions(icp=False, roi=roi)).instances
-    hyps = estimator.hypotheses(detected, None)
+    hyps = estimator.search.hypotheses(detected, None)
     assert any(h is not None and len(next(iter(h.values()))) >= 1 for h in hyps)

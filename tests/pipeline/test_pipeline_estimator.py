@@ -211,7 +211,7 @@ def test_batch_runs_the_network_once(scene) -> None:
 def test_pose_search_recovers_rotations_the_network_got_wrong(scene) -> None:
     """120° off is far outside ICP's basin: refining the network's pose alone stays wrong; the default
     multi-start search finds every part, and scores it by the share of its visible side the depth confirms."""
-    from slprnet.pipeline.types import IcpConfig
+    from slprnet.pipeline.config import IcpConfig
 
     pts = scene[0].points
     alone, _ = make(scene, rotation_off_deg=120.0, icp=IcpConfig(search_starts=0))

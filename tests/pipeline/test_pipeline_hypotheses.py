@@ -9,11 +9,9 @@ from conftest import render
 from slprnet.geometry.pose_distance import pose_distance
 from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
+from slprnet.pipeline.config import IcpConfig
+from slprnet.pipeline.depth_test import DepthSupport, RayIndex, depth_support, depth_supports
 from slprnet.pipeline.hypotheses import (
-    DepthSupport,
-    RayIndex,
-    depth_support,
-    depth_supports,
     fibonacci_directions,
     offset_centres,
     search_and_refine,
@@ -29,7 +27,6 @@ from slprnet.pipeline.refine import (
     facing_masks,
     refine_pose,
 )
-from slprnet.pipeline.types import IcpConfig
 
 # The pose of the part in the single-part views below.
 R_TRUE = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))

@@ -11,6 +11,7 @@ from slprnet.geometry.rotations import (
     random_rotations,
 )
 from slprnet.geometry.symmetry import parse_symmetry
+from slprnet.pipeline.config import PostprocessConfig
 from slprnet.pipeline.postprocess import (
     ClassSpec,
     average_rotation,
@@ -18,7 +19,6 @@ from slprnet.pipeline.postprocess import (
     cluster_centres,
     postprocess,
 )
-from slprnet.pipeline.types import PostprocessConfig
 
 DIAM = 0.1
 

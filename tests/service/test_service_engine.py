@@ -14,8 +14,8 @@ from service.core.engine import InferenceEngine, Intrinsics, ModelUnavailable, w
 from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
 from service.grpc_api.mailbox import LatestMailbox
 from service.settings import Settings, available_cpus, shipped_model_path
+from slprnet.pipeline.config import PostprocessConfig
 from slprnet.pipeline.estimator import EstimateOptions, EstimateResult
-from slprnet.pipeline.types import PostprocessConfig
 
 
 def make_engine(model, **kw) -> InferenceEngine:

@@ -39,8 +39,8 @@ from slprnet.evaluation.runner import Detection
 from slprnet.geometry.camera import depth_to_points
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.objects.catalog import Catalog, ObjectSpec, load_catalog
+from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, refine_pose
-from slprnet.pipeline.types import IcpConfig
 from slprnet.scenes.shard import Scene
 
 __all__ = [

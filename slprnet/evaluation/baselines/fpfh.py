@@ -17,7 +17,7 @@ per requested class:
    100 000 iterations, confidence 0.999), up to ``restarts`` = 3 times, keeping the best after ICP and
    stopping early at a fitness of 0.8;
 3. refine it with the pipeline's ICP (:func:`slprnet.pipeline.refine.refine_pose` on the whole
-   full-resolution cloud with the default :class:`~slprnet.pipeline.types.IcpConfig`), exactly as the
+   full-resolution cloud with the default :class:`~slprnet.pipeline.config.IcpConfig`), exactly as the
    SLPRNet estimator refines its instances;
 4. score it by the ICP fitness (the fraction of the camera-facing model points with a scene point within
    the final ICP correspondence distance; without ICP: RANSAC's fitness), remove the scene points within
@@ -64,8 +64,8 @@ from slprnet.evaluation.baselines.common import (
     point_cloud,
 )
 from slprnet.objects.catalog import Catalog, ObjectSpec
+from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.refine import SceneCloud
-from slprnet.pipeline.types import IcpConfig
 
 __all__ = ["FpfhConfig", "FpfhDetector"]
 

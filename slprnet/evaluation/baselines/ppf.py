@@ -20,7 +20,7 @@ Per scene: back-project the depth image, remove the bin (as for FPFH,
    so its output holds many near-copies of each instance. The hypotheses are taken by decreasing votes; one
    within ``raw_duplicate_factor`` (0.15 d, pose distance) of an accepted detection is skipped without ICP;
    the others are refined with the pipeline's ICP (:func:`slprnet.pipeline.refine.refine_pose`, default
-   :class:`~slprnet.pipeline.types.IcpConfig`, on the whole full-resolution cloud — exactly as SLPRNet's
+   :class:`~slprnet.pipeline.config.IcpConfig`, on the whole full-resolution cloud — exactly as SLPRNet's
    instances), at most ``max_refined`` per class and scene;
 4. score = ICP fitness (the fraction of the camera-facing model points with a scene point within the final
    ICP distance; without ICP, votes over the class's best votes); kept at ``min_fitness`` (0.3) or more;
@@ -55,8 +55,8 @@ from slprnet.evaluation.baselines.common import (
     point_cloud,
 )
 from slprnet.objects.catalog import Catalog, ObjectSpec
+from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.refine import SceneCloud
-from slprnet.pipeline.types import IcpConfig
 
 __all__ = ["PpfConfig", "PpfDetector", "trained_detector"]
 
