@@ -117,16 +117,16 @@ def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, *
 def searched(monkeypatch: pytest.MonkeyPatch) -> list[np.ndarray]:
     """The centres the pose search is run from, as the estimator calls it (the real search runs; each call
     is only recorded)."""
-    from slprnet.pipeline import estimator as estimator_module
+    from slprnet.pipeline import search as search_module
 
     calls: list[np.ndarray] = []
-    search = estimator_module.search_instance
+    search = search_module.search_instance
 
     def counted(scene_cloud, R, t, *args, **kwargs):  # type: ignore[no-untyped-def]
         calls.append(np.array(t))
         return search(scene_cloud, R, t, *args, **kwargs)
 
-    monkeypatch.setattr(estimator_module, "search_instance", counted)
+    monkeypatch.setattr(search_module, "search_instance", counted)
     return calls
 
 
@@ -287,16 +287,16 @@ def test_alternative_skip_fraction_skips_alternatives_of_a_settled_part(
     """``alternative_skip_fraction``: a duck the network calls a duck, hesitating towards bunny, is not
     searched as a bunny once the duck's fit confirms its visible side (the real search runs; it is only
     counted); a duck the network calls a bunny is searched as a duck too, and comes back as one."""
-    from slprnet.pipeline import estimator as estimator_module
+    from slprnet.pipeline import search as search_module
 
     searched: list[str] = []
-    search = estimator_module.search_instance
+    search = search_module.search_instance
 
     def counted(scene_cloud, R, t, surface, *args, **kwargs):  # type: ignore[no-untyped-def]
         searched.append("duck" if surface is est.surfaces.get(est.objects["duck"]) else "bunny")
         return search(scene_cloud, R, t, surface, *args, **kwargs)
 
-    monkeypatch.setattr(estimator_module, "search_instance", counted)
+    monkeypatch.setattr(search_module, "search_instance", counted)
     pts = scene[0].points
     _, truth, _, _ = scene
     counts = {}
