@@ -98,8 +98,9 @@ def query(options: EstimateOptions) -> dict[str, str]:
     return params
 
 
-def _request(p: Prepared) -> dict[str, Any]:
-    params = query(p.options)
+def _request(p: Prepared, timeout: float) -> dict[str, Any]:
+    # The server stops the estimate when the client stops waiting (its answer would be read by nobody).
+    params = {**query(p.options), "timeout": repr(float(timeout))}
     if p.encoding is None:
         url, content_type = "/v1/poses", "application/octet-stream"
     else:
@@ -159,7 +160,7 @@ class HttpTransport:
         return await retrying(self.policy, attempt)
 
     async def estimate(self, p: Prepared, timeout: float | None) -> PoseResult:
-        response = await self._send(_request(p), timeout)
+        response = await self._send(_request(p, self.timeout if timeout is None else timeout), timeout)
         return PoseResult.from_json(response.json())
 
     async def model_info(self, timeout: float | None) -> ModelInfo:

@@ -151,3 +151,19 @@ def track_id_param(
     ] = None,
 ) -> str | None:
     return track_id
+
+
+def timeout_param(
+    timeout: Annotated[
+        float | None,
+        Query(
+            gt=0,
+            le=86400,
+            description="seconds the client will wait for the answer (its own deadline): the estimate stops "
+            "when they have passed and the answer is 504 deadline-exceeded, which a client should not "
+            "retry as it is; the server's SLPRNET_REQUEST_TIMEOUT_S (120) bounds it",
+            examples=[10.0],
+        ),
+    ] = None,
+) -> float | None:
+    return timeout

@@ -36,6 +36,7 @@ _STATUS_SLUGS = {
     422: ("invalid-input", "Invalid input"),
     500: ("internal", "Internal server error"),
     503: ("unavailable", "Service unavailable"),
+    504: ("deadline-exceeded", "Deadline exceeded"),
 }
 
 

@@ -18,7 +18,14 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 
-from service.api.deps import get_engine, get_settings, pose_options, require_api_key, track_id_param
+from service.api.deps import (
+    get_engine,
+    get_settings,
+    pose_options,
+    require_api_key,
+    timeout_param,
+    track_id_param,
+)
 from service.api.errors import problem_responses, request_id_of
 from service.api.schemas import PointsBody, PoseResponse
 from service.core import decoding
@@ -102,7 +109,7 @@ DEPTH_BODY: dict[str, Any] = {
     }
 }
 
-ERRORS = problem_responses(400, 401, 413, 415, 422, 503)
+ERRORS = problem_responses(400, 401, 413, 415, 422, 503, 504)
 
 
 def decode_json_points(data: bytes) -> np.ndarray:
@@ -160,6 +167,7 @@ async def estimate_poses(
     request: Request,
     options: Annotated[EstimateOptions, Depends(pose_options)],
     track_id: Annotated[str | None, Depends(track_id_param)],
+    timeout: Annotated[float | None, Depends(timeout_param)],
     engine: Annotated[InferenceEngine, Depends(get_engine)],
     settings: Annotated[Settings, Depends(get_settings)],
 ) -> PoseResponse:
@@ -185,7 +193,9 @@ async def estimate_poses(
     start = time.perf_counter()
     points = await run_in_threadpool(_decode_cloud, data, fmt, settings.max_points)
     decode_ms = (time.perf_counter() - start) * 1000.0
-    result = await engine.estimate_cloud_async(points, options, decode_ms=decode_ms, track_id=track_id)
+    result = await engine.estimate_cloud_async(
+        points, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout
+    )
     return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")
 
 
@@ -229,6 +239,7 @@ async def estimate_poses_depth(
     request: Request,
     options: Annotated[EstimateOptions, Depends(pose_options)],
     track_id: Annotated[str | None, Depends(track_id_param)],
+    timeout: Annotated[float | None, Depends(timeout_param)],
     engine: Annotated[InferenceEngine, Depends(get_engine)],
     settings: Annotated[Settings, Depends(get_settings)],
     fx: Annotated[float | None, Query(description="focal length x, pixels")] = None,
@@ -279,6 +290,6 @@ async def estimate_poses_depth(
     depth = await run_in_threadpool(decoding.decode_depth, data, fmt, settings.max_points, k.width, k.height)
     decode_ms = (time.perf_counter() - start) * 1000.0
     result = await engine.estimate_depth_async(
-        depth, k, scale, options, decode_ms=decode_ms, track_id=track_id
+        depth, k, scale, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout
     )
     return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")

@@ -12,8 +12,11 @@ ICP) is :class:`slprnet.pipeline.estimator.PoseEstimator`'s; this module adds wh
 - admission: ``max_concurrent`` worker threads (``processes`` of them with estimator processes) and at
   most ``max_queue`` requests waiting for them. A
   request beyond that is refused at once with :class:`~service.core.errors.Overloaded` (HTTP 503 with
-  ``Retry-After``, gRPC RESOURCE_EXHAUSTED) instead of joining an unbounded queue; one that waits and runs
-  longer than ``request_timeout_s`` is given up (cancelled if it has not started);
+  ``Retry-After``, gRPC RESOURCE_EXHAUSTED) instead of joining an unbounded queue;
+- deadlines: each request has one, the client's (HTTP ``timeout``, the gRPC deadline) or at most
+  ``request_timeout_s``; its estimate checks it between steps (:mod:`slprnet.pipeline.deadline`) and stops
+  when it passes, and the answer is :class:`~service.core.errors.TimedOut` (504 / DEADLINE_EXCEEDED). A
+  server shutting down brings every live deadline forward to the end of ``shutdown_grace_s``;
 - tracking between requests: a request naming a ``track_id`` starts from the poses of the newest answered
   request with that id and leaves its own for the next (:mod:`service.core.tracks`);
 - timings: ``timing_ms`` of the estimator plus ``decode`` (transport decoding, measured by the caller) and
@@ -31,6 +34,7 @@ import dataclasses
 import logging
 import threading
 import time
+import weakref
 from collections.abc import Callable
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -39,7 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
+from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge, TimedOut
 from service.core.metrics import ServiceMetrics
 from service.core.model import ModelUnavailable as ModelUnavailable  # re-exported, as is warmup_cloud
 from service.core.model import build_estimator, warm_up_estimator
@@ -47,6 +51,7 @@ from service.core.model import warmup_cloud as warmup_cloud
 from service.core.tracks import TrackStore, check_track_id
 from service.settings import Settings
 from slprnet.geometry.camera import CameraIntrinsics
+from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.estimator import (
     EstimateOptions,
     EstimateResult,
@@ -127,6 +132,9 @@ class InferenceEngine:
         self._draining = False
         self._closed = False
         self._broken = False
+        # The deadlines of the requests admitted and not answered, brought forward at shutdown.
+        self._deadlines: weakref.WeakSet[Deadline] = weakref.WeakSet()
+        self._grace_until: float | None = None
         # Called (from any thread) when the engine can no longer serve: the runner stops the server.
         self.on_fatal: Callable[[], None] | None = None
         self.tracks = TrackStore(settings.request_tracks, settings.request_track_ttl_s)
@@ -314,28 +322,47 @@ class InferenceEngine:
         result.timing_ms["queue"] = queue_ms
         return result
 
-    def _timeout_error(self, cancelled: bool) -> Overloaded:
+    def deadline(self, timeout_s: float | None = None) -> Deadline:
+        """A request's deadline: ``timeout_s`` (the client's) or ``request_timeout_s``, whichever is
+        sooner, and no later than the end of the shutdown grace once the server is stopping.
+
+        Raises:
+            InvalidInput: ``timeout_s`` is not a positive number.
+        """
+        budget = self.settings.request_timeout_s
+        if timeout_s is not None:
+            if not timeout_s > 0:
+                raise InvalidInput(f"timeout must be a positive number of seconds, got {timeout_s!r}")
+            budget = min(budget, float(timeout_s))
+        deadline = Deadline.within(budget)
+        with self._lock:
+            if self._grace_until is not None:
+                deadline.tighten(self._grace_until)
+            self._deadlines.add(deadline)
+        return deadline
+
+    def _timeout_error(self, deadline: Deadline, cancelled: bool) -> TimedOut:
         self.metrics.rejected.labels(reason="timeout").inc()
-        where = "waiting for a worker" if cancelled else "running"
-        return Overloaded(
-            f"the request did not finish within {self.settings.request_timeout_s:g} s (it was {where}); "
-            f"retry in {self.settings.retry_after_s} s",
-            retry_after_s=self.settings.retry_after_s,
+        where = "waiting for a worker" if cancelled else "running; its estimate stops at its next step"
+        return TimedOut(
+            f"the request did not finish within its {deadline.budget_s:g} s deadline (it was {where})"
         )
 
-    def wait(self, future: concurrent.futures.Future[EstimateResult]) -> EstimateResult:
-        """Block for ``future``'s result, at most ``request_timeout_s``."""
+    def wait(self, future: concurrent.futures.Future[EstimateResult], deadline: Deadline) -> EstimateResult:
+        """Block for ``future``'s result until ``deadline``."""
         try:
-            return future.result(timeout=self.settings.request_timeout_s)
+            return future.result(timeout=max(deadline.remaining(), 0.0))
         except concurrent.futures.TimeoutError:
-            raise self._timeout_error(future.cancel()) from None
+            raise self._timeout_error(deadline, future.cancel()) from None
 
-    async def wait_async(self, future: concurrent.futures.Future[EstimateResult]) -> EstimateResult:
-        """Await ``future``'s result, at most ``request_timeout_s``."""
+    async def wait_async(
+        self, future: concurrent.futures.Future[EstimateResult], deadline: Deadline
+    ) -> EstimateResult:
+        """Await ``future``'s result until ``deadline``."""
         try:
-            return await asyncio.wait_for(asyncio.wrap_future(future), self.settings.request_timeout_s)
+            return await asyncio.wait_for(asyncio.wrap_future(future), max(deadline.remaining(), 0.0))
         except TimeoutError:
-            raise self._timeout_error(future.cancelled()) from None
+            raise self._timeout_error(deadline, future.cancelled()) from None
 
     # -- estimates ----------------------------------------------------------------------------------
 
@@ -349,24 +376,33 @@ class InferenceEngine:
             self.metrics.detections.labels(class_name=inst.class_name).inc()
         return result
 
-    def _cloud_now(self, points: np.ndarray, options: EstimateOptions) -> EstimateResult:
+    def _cloud_now(self, points: np.ndarray, options: EstimateOptions, deadline: Deadline) -> EstimateResult:
         try:
             if self.processes is not None:
-                return self.processes.estimate_cloud(points, options)
-            return self.estimator.estimate(points, options)
+                return self.processes.estimate_cloud(points, options, deadline)
+            return self.estimator.estimate(points, options, deadline=deadline)
+        except DeadlineExceeded as exc:
+            raise TimedOut(str(exc)) from None
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
         except BrokenProcessPool:
             raise self._processes_lost() from None
 
     def _depth_now(
-        self, depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, options: EstimateOptions
+        self,
+        depth: np.ndarray,
+        intrinsics: Intrinsics,
+        depth_scale: float,
+        options: EstimateOptions,
+        deadline: Deadline,
     ) -> EstimateResult:
         try:
             camera = intrinsics.camera(depth)
             if self.processes is not None:
-                return self.processes.estimate_depth(depth, camera, depth_scale, options)
-            return self.estimator.estimate_depth(depth, camera, depth_scale, options)
+                return self.processes.estimate_depth(depth, camera, depth_scale, options, deadline)
+            return self.estimator.estimate_depth(depth, camera, depth_scale, options, deadline=deadline)
+        except DeadlineExceeded as exc:
+            raise TimedOut(str(exc)) from None
         except ValueError as exc:
             raise InvalidInput(str(exc)) from None
         except BrokenProcessPool:
@@ -404,18 +440,26 @@ class InferenceEngine:
             )
 
     def submit_cloud(
-        self, points: np.ndarray, options: EstimateOptions
+        self, points: np.ndarray, options: EstimateOptions, deadline: Deadline | None = None
     ) -> concurrent.futures.Future[EstimateResult]:
-        """Admit an estimate on ``points`` (N, 3) and return its future (see :meth:`submit`)."""
+        """Admit an estimate on ``points`` (N, 3) and return its future (see :meth:`submit`); ``deadline``
+        defaults to :meth:`deadline`'s."""
         self._check_cloud_size(points)
-        return self.submit(self._cloud_now, points, options)
+        return self.submit(self._cloud_now, points, options, deadline or self.deadline())
 
     def submit_depth(
-        self, depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, options: EstimateOptions
+        self,
+        depth: np.ndarray,
+        intrinsics: Intrinsics,
+        depth_scale: float,
+        options: EstimateOptions,
+        deadline: Deadline | None = None,
     ) -> concurrent.futures.Future[EstimateResult]:
-        """Admit an estimate on a depth image (H, W) and return its future (see :meth:`submit`)."""
+        """Admit an estimate on a depth image (H, W) and return its future (see :meth:`submit_cloud`)."""
         self._check_depth_size(depth)
-        return self.submit(self._depth_now, depth, intrinsics, depth_scale, options)
+        return self.submit(
+            self._depth_now, depth, intrinsics, depth_scale, options, deadline or self.deadline()
+        )
 
     def _begin_track(
         self, options: EstimateOptions, track_id: str | None
@@ -442,6 +486,7 @@ class InferenceEngine:
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
         track_id: str | None = None,
+        timeout_s: float | None = None,
     ) -> EstimateResult:
         """Instances in a cloud, blocking; ``points`` (N, 3) camera frame, metres. ``track_id``: start from
         the poses of the newest answered request with this id, and keep this one's
@@ -450,11 +495,13 @@ class InferenceEngine:
         Raises:
             PayloadTooLarge: more than ``max_points`` points.
             InvalidInput: the pipeline rejected the cloud or the options, or a malformed ``track_id``.
-            NotReady, Overloaded: see :meth:`submit`, or the request timed out.
+            NotReady, Overloaded: see :meth:`submit`.
+            TimedOut: the request's deadline (:meth:`deadline` of ``timeout_s``) passed.
         """
+        deadline = self.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
-        future = self.submit_cloud(points, opts)
-        return self._end_track(track_id, ticket, self._finish(self.wait(future), decode_ms))
+        future = self.submit_cloud(points, opts, deadline)
+        return self._end_track(track_id, ticket, self._finish(self.wait(future, deadline), decode_ms))
 
     def estimate_depth(
         self,
@@ -464,12 +511,14 @@ class InferenceEngine:
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
         track_id: str | None = None,
+        timeout_s: float | None = None,
     ) -> EstimateResult:
         """Instances in a depth image (H, W) in ``depth_scale`` metres per unit, blocking; ``track_id`` as
-        for :meth:`estimate_cloud`."""
+        and ``timeout_s`` as for :meth:`estimate_cloud`."""
+        deadline = self.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
-        future = self.submit_depth(depth, intrinsics, depth_scale, opts)
-        return self._end_track(track_id, ticket, self._finish(self.wait(future), decode_ms))
+        future = self.submit_depth(depth, intrinsics, depth_scale, opts, deadline)
+        return self._end_track(track_id, ticket, self._finish(self.wait(future, deadline), decode_ms))
 
     async def estimate_cloud_async(
         self,
@@ -477,11 +526,14 @@ class InferenceEngine:
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
         track_id: str | None = None,
+        timeout_s: float | None = None,
     ) -> EstimateResult:
         """:meth:`estimate_cloud` for asyncio callers (the event loop is never blocked)."""
+        deadline = self.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
-        future = self.submit_cloud(points, opts)
-        return self._end_track(track_id, ticket, self._finish(await self.wait_async(future), decode_ms))
+        future = self.submit_cloud(points, opts, deadline)
+        result = await self.wait_async(future, deadline)
+        return self._end_track(track_id, ticket, self._finish(result, decode_ms))
 
     async def estimate_depth_async(
         self,
@@ -491,17 +543,26 @@ class InferenceEngine:
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
         track_id: str | None = None,
+        timeout_s: float | None = None,
     ) -> EstimateResult:
         """:meth:`estimate_depth` for asyncio callers."""
+        deadline = self.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
-        future = self.submit_depth(depth, intrinsics, depth_scale, opts)
-        return self._end_track(track_id, ticket, self._finish(await self.wait_async(future), decode_ms))
+        future = self.submit_depth(depth, intrinsics, depth_scale, opts, deadline)
+        result = await self.wait_async(future, deadline)
+        return self._end_track(track_id, ticket, self._finish(result, decode_ms))
 
     # -- shutdown -----------------------------------------------------------------------------------
 
     def begin_shutdown(self) -> None:
         """Report not ready (probes, new requests at the front ends get 503); requests already being
-        handled are still admitted and finish."""
+        handled are still admitted and finish, by the end of ``shutdown_grace_s`` at the latest (their
+        deadlines are brought forward to it)."""
+        with self._lock:
+            if self._grace_until is None:
+                self._grace_until = time.monotonic() + self.settings.shutdown_grace_s
+                for deadline in list(self._deadlines):
+                    deadline.tighten(self._grace_until)
         self._draining = True
         self.metrics.ready.set(0)
 

@@ -96,6 +96,17 @@ class InvalidInput(ServiceError):
     slug = "invalid-input"
 
 
+class TimedOut(ServiceError):
+    """The request's deadline passed (the client's ``timeout`` / gRPC deadline, or the server's
+    ``request_timeout_s``): its estimate stopped where it was. Not retried blindly: the same request would
+    need the same time again."""
+
+    http_status = 504
+    grpc_code = grpc.StatusCode.DEADLINE_EXCEEDED
+    title = "Deadline exceeded"
+    slug = "deadline-exceeded"
+
+
 class Unavailable(ServiceError):
     """Temporarily unable to serve; the client should retry after :attr:`retry_after_s` seconds."""
 

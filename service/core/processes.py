@@ -43,6 +43,7 @@ if TYPE_CHECKING:
     import numpy as np
 
     from slprnet.geometry.camera import CameraIntrinsics
+    from slprnet.pipeline.deadline import Deadline
     from slprnet.pipeline.estimator import EstimateOptions, EstimateResult, PoseEstimator
 
 __all__ = ["EstimatorProcesses", "cpu_shares"]
@@ -157,14 +158,20 @@ def _start(warm: bool) -> tuple[int, list[int], float | None]:
     return os.getpid(), sorted(os.sched_getaffinity(0)), ms
 
 
-def _estimate_cloud(points: np.ndarray, options: EstimateOptions) -> EstimateResult:
-    return _estimator().estimate(points, options)
+def _estimate_cloud(
+    points: np.ndarray, options: EstimateOptions, deadline: Deadline | None
+) -> EstimateResult:
+    return _estimator().estimate(points, options, deadline=deadline)
 
 
 def _estimate_depth(
-    depth: np.ndarray, intrinsics: CameraIntrinsics, depth_scale: float, options: EstimateOptions
+    depth: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    depth_scale: float,
+    options: EstimateOptions,
+    deadline: Deadline | None,
 ) -> EstimateResult:
-    return _estimator().estimate_depth(depth, intrinsics, depth_scale, options)
+    return _estimator().estimate_depth(depth, intrinsics, depth_scale, options, deadline=deadline)
 
 
 class EstimatorProcesses:
@@ -246,13 +253,16 @@ class EstimatorProcesses:
             raise
         return result
 
-    def estimate_cloud(self, points: np.ndarray, options: EstimateOptions) -> EstimateResult:
-        """``PoseEstimator.estimate`` in the next free worker (blocks; its exceptions propagate).
+    def estimate_cloud(
+        self, points: np.ndarray, options: EstimateOptions, deadline: Deadline | None = None
+    ) -> EstimateResult:
+        """``PoseEstimator.estimate`` in the next free worker (blocks; its exceptions propagate). The
+        worker gets a copy of ``deadline`` (one monotonic clock for all processes).
 
         Raises:
             concurrent.futures.process.BrokenProcessPool: a worker has died; the pool estimates no more.
         """
-        return self._call(_estimate_cloud, points, options)
+        return self._call(_estimate_cloud, points, options, deadline)
 
     def estimate_depth(
         self,
@@ -260,9 +270,10 @@ class EstimatorProcesses:
         intrinsics: CameraIntrinsics,
         depth_scale: float,
         options: EstimateOptions,
+        deadline: Deadline | None = None,
     ) -> EstimateResult:
         """``PoseEstimator.estimate_depth`` in the next free worker."""
-        return self._call(_estimate_depth, depth, intrinsics, depth_scale, options)
+        return self._call(_estimate_depth, depth, intrinsics, depth_scale, options, deadline)
 
     def close(self) -> None:
         """Stop the workers once the estimates they run have finished (at once, when one has died).

@@ -103,6 +103,7 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         on_submit: Callable[[], None] | None = None,
         priors: list[PosePrior] | None = None,
         track_id: str | None = None,
+        timeout_s: float | None = None,
     ) -> tuple[Any, EstimateResult]:
         """One ``EstimatePosesRequest`` -> ``EstimatePosesResponse`` and the pipeline's result; raises
         :class:`ServiceError`.
@@ -110,7 +111,8 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
         ``on_submit`` is called in the same step as the estimate is handed to the engine (after decoding),
         so a caller counting its requests not yet in the engine never sees one in neither place.
         ``priors``: the poses of an earlier frame to track (:attr:`EstimateOptions.priors`); ``track_id``:
-        track from the engine's kept poses of that id instead (:mod:`service.core.tracks`).
+        track from the engine's kept poses of that id instead (:mod:`service.core.tracks`); ``timeout_s``:
+        the call's deadline (the estimate stops when it passes).
         """
         engine = self.engine
         if not engine.ready:
@@ -130,7 +132,7 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             if on_submit is not None:
                 on_submit()
             result = await engine.estimate_cloud_async(
-                points, options, decode_ms=decode_ms, track_id=track_id
+                points, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout_s
             )
         elif which == "depth":
             depth = request.depth
@@ -150,7 +152,13 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             if on_submit is not None:
                 on_submit()
             result = await engine.estimate_depth_async(
-                image, intrinsics, depth.depth_scale, options, decode_ms=decode_ms, track_id=track_id
+                image,
+                intrinsics,
+                depth.depth_scale,
+                options,
+                decode_ms=decode_ms,
+                track_id=track_id,
+                timeout_s=timeout_s,
             )
         else:
             raise InvalidInput("the request carries neither a cloud nor a depth image")
@@ -166,7 +174,12 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
                     "options.track is a StreamPoses option: a unary request tracks by options.track_id"
                 )
             track_id = request.options.track_id or None
-            response, _ = await self._estimate(request, request_id[:128], track_id=track_id)
+            # The client's deadline, as gRPC carries it (None without one; one already past: at once).
+            remaining = context.time_remaining()
+            timeout_s = None if remaining is None else max(float(remaining), 1e-3)
+            response, _ = await self._estimate(
+                request, request_id[:128], track_id=track_id, timeout_s=timeout_s
+            )
         except ServiceError as exc:
             self._record("EstimatePoses", exc.grpc_code, start)
             await self._abort(context, exc)

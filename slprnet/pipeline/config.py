@@ -64,6 +64,12 @@ class IcpConfig:
             the part's radius 0.5 plus the network's translation error).
         search_voxel_factor: voxel size the searched scene points are thinned to.
         search_keep: best search results refined coarse-to-fine; the best after refinement is returned.
+            One: the search's own ranking, made on poses its last round already fitted, rarely puts the
+            better pose second, and each refined candidate is the costliest step of a part's search
+            (``docs/tuning.md``).
+        search_refine_factors: the coarse-to-fine stages (as ``distance_factors``) that refine the search's
+            results. Without ``distance_factors``' first, coarse stage: that one exists to reach the network's
+            translation error, and the search's rounds have already closed it (``docs/tuning.md``).
         search_offset_factor, search_offset_starts: the search also starts ``search_offset_starts``
             rotations (asymmetric count, fewer for symmetric objects as for ``search_starts``) from each of
             six centres shifted by this factor along and across the camera ray
@@ -124,7 +130,8 @@ class IcpConfig:
     search_convergence_tolerance: float = 1e-6
     search_crop_factor: float = 0.8
     search_voxel_factor: float = 0.02
-    search_keep: int = 3
+    search_keep: int = 1
+    search_refine_factors: tuple[float, ...] = (0.1, 0.05)
     search_offset_factor: float = 0.0
     search_offset_starts: int = 24
     search_self_occlusion: bool = True
@@ -139,7 +146,7 @@ class IcpConfig:
             raise ValueError(f"score_view_fraction must lie in [0, 1], got {self.score_view_fraction}")
         if self.method not in ("generalized", "point_to_plane"):
             raise ValueError(f"method must be 'generalized' or 'point_to_plane', got {self.method!r}")
-        for name in ("distance_factors", "track_distance_factors"):
+        for name in ("distance_factors", "search_refine_factors", "track_distance_factors"):
             factors = getattr(self, name)
             if not factors or any(f <= 0 for f in factors):
                 raise ValueError(f"{name} must be a non-empty tuple of positive factors, got {factors}")
@@ -250,6 +257,10 @@ class PostprocessConfig:
         fallback_score: with a rotation stage, a part whose best pose from the hypotheses scores below
             this is searched again from ``icp.search_starts`` uniform starts, and keeps the better fit; 0
             never falls back (nor does ``icp.search_starts = 0``).
+        fallback_visibility_ratio: with it above 0, the fallback's bar for a part is the lower of
+            ``fallback_score`` and this times the part's predicted visibility (:attr:`Instance.visibility`):
+            a correct pose of a half-buried part confirms about half of its visible side, so an absolute
+            bar sends every buried part to the uniform search, which finds no better pose for it.
         icp: :class:`IcpConfig`.
     """
 
@@ -279,6 +290,7 @@ class PostprocessConfig:
     hypotheses: int = 8
     hypothesis_separation_deg: float = 20.0
     fallback_score: float = 0.5
+    fallback_visibility_ratio: float = 0.8
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
@@ -290,6 +302,8 @@ class PostprocessConfig:
             )
         if not 0.0 <= self.fallback_score <= 1.0:
             raise ValueError(f"fallback_score must lie in [0, 1], got {self.fallback_score}")
+        if self.fallback_visibility_ratio < 0:
+            raise ValueError(f"fallback_visibility_ratio must be >= 0, got {self.fallback_visibility_ratio}")
         if self.alternative_choice not in ("searched", "refined"):
             raise ValueError(
                 f"alternative_choice must be 'searched' or 'refined', got {self.alternative_choice!r}"

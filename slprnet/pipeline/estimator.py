@@ -23,6 +23,7 @@ import numpy as np
 
 from slprnet.geometry.camera import CameraIntrinsics, depth_to_points
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
+from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.model_info import ModelInfo
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
@@ -57,6 +58,8 @@ if TYPE_CHECKING:
 
 __all__ = [
     "NO_REFINEMENT",
+    "Deadline",
+    "DeadlineExceeded",
     "EstimateOptions",
     "EstimateResult",
     "IcpConfig",
@@ -194,12 +197,15 @@ class PoseEstimator:
 
     # -- public API ---------------------------------------------------------------------------------
 
-    def estimate(self, points: np.ndarray, options: EstimateOptions | None = None) -> EstimateResult:
+    def estimate(
+        self, points: np.ndarray, options: EstimateOptions | None = None, deadline: Deadline | None = None
+    ) -> EstimateResult:
         """Instances in one cloud.
 
         Args:
             points: (N, 3) floating camera-frame points, metres (any N; NaN rows are dropped).
             options: per-request options.
+            deadline: when the work must stop (checked between steps, :mod:`~slprnet.pipeline.deadline`).
 
         Returns:
             :class:`EstimateResult`, instances best score first.
@@ -207,17 +213,22 @@ class PoseEstimator:
         Raises:
             ValueError: bad points or options (the message names the problem).
             ModelOutputError: the runner broke the output contract.
+            DeadlineExceeded: ``deadline`` passed; the work stopped before its next step.
         """
-        return self.estimate_batch([points], options)[0]
+        return self.estimate_batch([points], options, deadline)[0]
 
     def estimate_batch(
-        self, clouds: Sequence[np.ndarray], options: EstimateOptions | Sequence[EstimateOptions] | None = None
+        self,
+        clouds: Sequence[np.ndarray],
+        options: EstimateOptions | Sequence[EstimateOptions] | None = None,
+        deadline: Deadline | None = None,
     ) -> list[EstimateResult]:
         """Instances in several clouds with one network call.
 
         Args:
             clouds: B arrays (N_b, 3).
             options: one :class:`EstimateOptions` for all clouds, or one per cloud.
+            deadline: as for :meth:`estimate`, for the whole batch.
 
         Returns:
             B :class:`EstimateResult`; each one's ``timing_ms["inference"]`` is the whole batch's.
@@ -259,6 +270,8 @@ class PoseEstimator:
                 )
                 batch.append(p.full[idx].astype(np.float32))
             starts.append(len(batch))
+        if deadline is not None:
+            deadline.check("the network")
         start = time.perf_counter()
         outputs = self._infer(np.stack(batch))
         t_inf = _ms(start)
@@ -268,6 +281,8 @@ class PoseEstimator:
             searched = o.icp and self.searches
             rows = slice(starts[b], starts[b + 1])
             votes, voters = merge_passes(outputs[rows], batch[rows])
+            if deadline is not None:
+                deadline.check("clustering")
             start = time.perf_counter()
             instances = postprocess(
                 votes,
@@ -300,11 +315,13 @@ class PoseEstimator:
             # The rotation stage runs inside the search (a wave of parts at a time, so a pick request pays
             # for the parts it searches only); its time is the second network's inference, not ICP's.
             stage_ms: list[float] = []
-            if o.icp and instances:
+            if searched and instances:
                 stop_at = (o.max_instances, o.min_score) if o.stop_early and o.max_instances else None
-                instances, priors = self._refine(
-                    instances, SceneCloud(p.full), alternatives, stop_at, o.priors, stage_ms=stage_ms
+                instances, priors = self.search.run(
+                    instances, SceneCloud(p.full), alternatives, stop_at, o.priors, stage_ms, deadline
                 )
+            elif o.icp and instances:
+                instances = self._refine_network_poses(instances, SceneCloud(p.full))
             if searched:
                 instances = select_instances(instances, self.config, o.max_instances, o.min_score)
             t_icp = _ms(start) - sum(stage_ms)
@@ -335,6 +352,7 @@ class PoseEstimator:
         depth_scale: float,
         options: EstimateOptions | None = None,
         stride: int = 1,
+        deadline: Deadline | None = None,
     ) -> EstimateResult:
         """Instances in a depth image ``(H, W)`` of ``intrinsics``'s size, in ``depth_scale`` metres per
         unit (see :func:`~slprnet.geometry.camera.depth_to_points`).
@@ -344,7 +362,7 @@ class PoseEstimator:
         start = time.perf_counter()
         points = depth_to_points(depth, intrinsics, depth_scale, stride=stride)
         t_depth = _ms(start)
-        result = self.estimate(points, options)
+        result = self.estimate(points, options, deadline)
         result.timing_ms["preprocess"] += t_depth
         result.timing_ms["total"] += t_depth
         return result
@@ -419,20 +437,9 @@ class PoseEstimator:
             per_cloud.append(element)
         return per_cloud
 
-    def _refine(
-        self,
-        instances: list[Instance],
-        scene: SceneCloud,
-        alternatives: Sequence[tuple[int, ...]] | None = None,
-        stop_at: tuple[int, float | None] | None = None,
-        priors: Sequence[PosePrior] | None = None,
-        stage_ms: list[float] | None = None,
-    ) -> tuple[list[Instance], list[PosePrior]]:
-        """The instances refined (or searched), and the priors the search leaves for the next frame;
-        ``stage_ms`` collects the milliseconds the rotation stage took."""
+    def _refine_network_poses(self, instances: list[Instance], scene: SceneCloud) -> list[Instance]:
+        """The network's poses refined by ICP alone (no search: no start rotations, no rotation stage)."""
         icp: IcpConfig = self.config.icp
-        if self.searches:
-            return self.search.run(instances, scene, alternatives, stop_at, priors, stage_ms)
 
         def refine_one(inst: Instance) -> Instance:
             spec, surface = self.search.class_surface(inst.class_index)
@@ -441,4 +448,4 @@ class PoseEstimator:
             )
             return inst.replace(R=R, t=t, refinement=refinement)
 
-        return self.workers.map(refine_one, instances), []
+        return self.workers.map(refine_one, instances)

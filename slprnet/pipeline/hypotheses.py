@@ -430,7 +430,7 @@ def refine_search(
         ``(R, t, refinement, support)`` with ``support`` the depth test of the returned pose over the
         visible model side (unoccluded by the model itself), or None when the search left no candidate.
     """
-    unleashed = _unleashed(config)
+    unleashed = replace(_unleashed(config), distance_factors=config.search_refine_factors)
     best: tuple[np.ndarray, np.ndarray, Refinement, DepthSupport] | None = None
     best_score = -np.inf
     lead = outcome.candidates[0].score if outcome.candidates else 0.0

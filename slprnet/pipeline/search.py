@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
+from slprnet.pipeline.deadline import Deadline
 from slprnet.pipeline.depth_test import DepthSupport
 from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance, track_pose
 from slprnet.pipeline.parallel import WorkerPool
@@ -156,6 +157,13 @@ class PoseSearch:
         support = outcome.candidates[0].support
         return support.confirmed_fraction(self.config.icp.violation_weight, min_facing) >= gate
 
+    def fallback_bar(self, inst: Instance) -> float:
+        """The score below which a part searched from its hypotheses is searched again from uniform starts
+        (:attr:`PostprocessConfig.fallback_score`, :attr:`PostprocessConfig.fallback_visibility_ratio`)."""
+        bar = self.config.fallback_score
+        ratio = self.config.fallback_visibility_ratio
+        return bar if ratio <= 0 else min(bar, ratio * float(inst.visibility))
+
     def min_facing(self, surface: ModelSurface) -> float:
         """The fewest visible samples an instance score is taken over (``IcpConfig.score_view_fraction``
         of the object's typical visible side)."""
@@ -172,6 +180,7 @@ class PoseSearch:
         stop_at: tuple[int, float | None] | None = None,
         priors: Sequence[PosePrior] | None = None,
         stage_ms: list[float] | None = None,
+        deadline: Deadline | None = None,
     ) -> tuple[list[Instance], list[PosePrior]]:
         """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
         on the worker threads; the score becomes the share of the refined pose's visible side that the
@@ -193,8 +202,11 @@ class PoseSearch:
 
         With a rotation stage, each wave's instances get its hypotheses first (one network call per wave,
         :meth:`hypotheses`; its milliseconds are appended to ``stage_ms``) and are searched from those
-        rotations; only when its best pose scores below :attr:`PostprocessConfig.fallback_score`
-        is it searched again from the uniform starts (``icp.search_starts``), keeping the better fit.
+        rotations; only when its best pose scores below :meth:`fallback_bar` is it searched again from
+        the uniform starts (``icp.search_starts``), keeping the better fit.
+
+        ``deadline`` is checked before each wave, each part and each class a part is searched as; once it
+        has passed, :class:`~slprnet.pipeline.deadline.DeadlineExceeded` ends the search.
         """
         icp: IcpConfig = self.config.icp
         alts: list[tuple[int, ...]] = (
@@ -246,8 +258,13 @@ class PoseSearch:
                 return None
             return kept.replace(track=Track(prior.searched_score, prior.tracked_frames + 1))
 
+        def check(step: str) -> None:
+            if deadline is not None:
+                deadline.check(step)
+
         def search_one(job: _Job) -> Instance | None:
             inst, others, match, starts = job
+            check(f"searching a {inst.class_name}")
             if match is not None:
                 tracked = track(inst, *match)
                 if tracked is not None:
@@ -255,9 +272,10 @@ class PoseSearch:
             if starts is None:
                 return search_from(inst, others, None)[0]
             best, area = search_from(inst, others, starts)
-            fallback = self.config.fallback_score
+            fallback = self.fallback_bar(inst)
             if icp.search_starts == 0 or fallback <= 0 or (best is not None and best.score >= fallback):
                 return best
+            check(f"the uniform search of a {inst.class_name}")
             uniform, uniform_area = search_from(inst, others, None)
             return uniform if uniform is not None and uniform_area > area else best
 
@@ -268,6 +286,7 @@ class PoseSearch:
             uniform starts), with the area its best fit explains."""
             searched = []
             for index in (inst.class_index, *others):
+                check(f"searching a {inst.class_name} as class {index}")
                 spec, surface = self.class_surface(index)
                 rotations = None if starts is None else starts.get(index)
                 if starts is not None and rotations is None:
@@ -320,6 +339,7 @@ class PoseSearch:
         done: list[tuple[Instance, Instance]] = []
 
         def run(wave: list[_Job]) -> None:
+            check("the next wave of the pose search")
             if self.rotation_stage is not None:
                 t_stage = time.perf_counter()
                 starts = self.hypotheses([job[0] for job in wave], [job[1] for job in wave])

@@ -31,6 +31,8 @@ SINGLE_ONLY = {"track_id"}
 # Options that are fields of EstimatePosesRequest rather than of its options message.
 REQUEST_FIELDS = {"frame_id"}
 INTRINSICS = {"fx", "fy", "cx", "cy", "depth_scale", "width", "height"}
+# The request's deadline: HTTP's query, gRPC's own call deadline; the SDK's ``timeout`` argument sends it.
+DEADLINE = {"timeout"}
 
 
 def pipeline_options() -> set[str]:
@@ -93,7 +95,7 @@ def test_the_http_query_names_the_same_options() -> None:
     for path, extra in (("/v1/poses", set()), ("/v1/poses/depth", INTRINSICS)):
         params = spec["paths"][path]["post"]["parameters"]
         query = {p["name"] for p in params if p["in"] == "query"}
-        assert query == (contract() - STREAM_ONLY) | extra, path
+        assert query == (contract() - STREAM_ONLY) | DEADLINE | extra, path
 
 
 def _through_grpc(options: Any) -> PipelineOptions:

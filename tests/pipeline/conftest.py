@@ -1,4 +1,5 @@
-"""Shared fixtures of the pipeline tests: catalog objects and a tiny ray-cast depth camera."""
+"""Shared fixtures of the pipeline tests: catalog objects, a tiny ray-cast depth camera and a stand-in
+rotation-stage network."""
 
 from __future__ import annotations
 
@@ -68,3 +69,19 @@ def catalog():
 @pytest.fixture(scope="session")
 def bunny(catalog) -> ObjectSpec:
     return catalog.get("bunny")
+
+
+class PeakedRotationNetwork:
+    """A stand-in rotation-stage network (the stage's injected dependency) whose logits peak at one grid
+    rotation per class index: ``peaks[class] = grid row``."""
+
+    def __init__(self, grid: np.ndarray, peaks: dict[int, int], crop_points: int = 64) -> None:
+        self.grid, self.peaks, self.crop_points, self.calls = grid, peaks, crop_points, 0
+
+    def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        assert points.shape[1:] == (self.crop_points, 3) and view.shape == (len(points), 3)
+        logits = np.zeros((len(points), len(self.grid)))
+        for i, c in enumerate(classes):
+            logits[i, self.peaks[int(c)]] = 20.0
+        return logits

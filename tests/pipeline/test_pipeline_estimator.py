@@ -11,11 +11,12 @@ import dataclasses
 
 import numpy as np
 import pytest
-from conftest import CX, CY, FX, FY, render
+from conftest import CX, CY, FX, FY, PeakedRotationNetwork, render
 from scipy.spatial import cKDTree
 
 from slprnet.geometry.camera import CameraIntrinsics
 from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
+from slprnet.geometry.symmetry import parse_symmetry
 from slprnet.pipeline.estimator import (
     EstimateOptions,
     ModelInfo,
@@ -99,7 +100,7 @@ def scene(catalog):
     return frame, truth, info, {"bunny": bunny, "duck": duck}
 
 
-def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, **config):
+def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, rotation_stage=None, **config):
     frame, truth, info, objects = scene
     runner = OracleRunner(
         frame.points,
@@ -110,7 +111,10 @@ def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, *
         mislabel=mislabel,
         hesitate=hesitate,
     )
-    return PoseEstimator(runner, info, objects, PostprocessConfig(**config), workers=workers), runner
+    estimator = PoseEstimator(
+        runner, info, objects, PostprocessConfig(**config), workers=workers, rotation_stage=rotation_stage
+    )
+    return estimator, runner
 
 
 @pytest.fixture
@@ -229,6 +233,36 @@ def test_pose_search_recovers_rotations_the_network_got_wrong(scene) -> None:
     assert len(strict) == 3 and all(i.score >= 0.7 for i in strict)
     best = est.estimate(pts, EstimateOptions(max_instances=1)).instances
     assert len(best) == 1 and best[0].score == max(i.score for i in result.instances)
+
+
+def test_parts_whose_hypotheses_all_fail_fall_back_to_the_uniform_search(scene) -> None:
+    """A rotation stage peaked at one wrong rotation per class and a network 120° off: searched from those
+    alone the parts stay wrong; the fallback searches every part scoring below its bar from the uniform
+    starts and finds it. The bar is scaled down by the predicted visibility (``fallback_visibility_ratio``):
+    a correct pose of a part the network sees little of confirms little of its visible side."""
+    from slprnet.geometry.symmetry import rotation_error_deg
+    from slprnet.pipeline.rotation_stage import RotationStage, RotationStageInfo, rotation_grid
+
+    grid = rotation_grid(256)
+    peaks = {1: 7, 2: 99}
+    for cls, R, _ in scene[1]:  # the premise: every hypothesis is far outside ICP's basin
+        assert rotation_error_deg(grid[peaks[cls]], R, parse_symmetry("none")) > 45.0
+    info = RotationStageInfo(("bunny", "duck"), grid_size=256, crop_points=64)
+    stage = RotationStage(PeakedRotationNetwork(grid, peaks), info, ["bunny", "duck"])
+    pts = scene[0].points
+
+    def rotation_errors(**config) -> list[float]:
+        est, _ = make(scene, rotation_off_deg=120.0, rotation_stage=stage, hypotheses=1, **config)
+        return [dr for _, _, dr, _ in match(est.estimate(pts).instances, scene[1])]
+
+    assert max(rotation_errors(fallback_score=0.0)) > 20.0
+    assert max(rotation_errors()) < 1.0
+    est, _ = make(scene, rotation_stage=stage)
+    part = est.estimate(pts, EstimateOptions(icp=False)).instances[0]
+    for visibility, bar in ((1.0, 0.5), (0.4, 0.32), (0.0, 0.0)):
+        assert est.search.fallback_bar(part.replace(visibility=visibility)) == pytest.approx(bar)
+    absolute, _ = make(scene, rotation_stage=stage, fallback_visibility_ratio=0.0)
+    assert absolute.search.fallback_bar(part.replace(visibility=0.4)) == 0.5
 
 
 @pytest.mark.parametrize("choice", ["refined", "searched"])
@@ -599,3 +633,35 @@ def test_a_model_trained_on_crops_crops_clouds_sent_without_an_roi(scene) -> Non
     assert len(estimator(default_roi=None).estimate(pts, EstimateOptions(icp=False)).instances) == 3
     with pytest.raises(ValueError, match=r"default_roi must be 'model', None or a box"):
         estimator(default_roi="bin")
+
+
+def test_a_deadline_stops_the_estimate_before_its_next_step(scene, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A deadline already past stops the estimate before the network; one that passes while the first part
+    is searched stops it before the next part (one worker: parts one after another), whatever is left."""
+    import time
+
+    from slprnet.pipeline import search as search_module
+    from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
+
+    pts = scene[0].points
+    est, runner = make(scene, rotation_off_deg=120.0, workers=1)
+    with pytest.raises(DeadlineExceeded, match="before the network"):
+        est.estimate(pts, deadline=Deadline(time.monotonic() - 1.0))
+    assert runner.batch_sizes == []
+    deadline = Deadline.within(60.0)
+    search = search_module.search_instance
+    calls = []
+
+    def passes_during_the_first(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        deadline.tighten(time.monotonic())
+        return search(*args, **kwargs)
+
+    monkeypatch.setattr(search_module, "search_instance", passes_during_the_first)
+    with pytest.raises(DeadlineExceeded, match=r"60 s deadline passed .* before searching a (bunny|duck)"):
+        est.estimate(pts, deadline=deadline)
+    assert len(calls) == 1  # of the three parts (and their classes), only the first was searched
+    monkeypatch.undo()
+    assert len(est.estimate(pts, deadline=Deadline.within(60.0)).instances) == 3
+    with pytest.raises(ValueError, match="positive number of seconds"):
+        Deadline.within(0.0)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import PeakedRotationNetwork
 
 from slprnet.geometry.rotations import random_rotations
 from slprnet.geometry.symmetry import parse_symmetry, rotation_error_deg, symmetric_angles
@@ -89,24 +90,9 @@ def test_a_crop_is_centred_scaled_and_looks_along_its_ray() -> None:
         crop_input(np.zeros((0, 3)), 0.1, 128, np.random.default_rng(0))
 
 
-class _PeakedNetwork:
-    """A stand-in network whose logits peak at the grid rotation nearest a given rotation per class."""
-
-    def __init__(self, grid: np.ndarray, peaks: dict[int, int]) -> None:
-        self.grid, self.peaks, self.calls = grid, peaks, 0
-
-    def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
-        self.calls += 1
-        assert points.shape[1:] == (64, 3) and view.shape == (len(points), 3)
-        logits = np.zeros((len(points), len(self.grid)))
-        for i, c in enumerate(classes):
-            logits[i, self.peaks[int(c)]] = 20.0
-        return logits
-
-
 def test_hypotheses_map_classes_and_read_the_grid() -> None:
     info = RotationStageInfo(("gear", "bunny"), grid_size=256, crop_points=64)
-    network = _PeakedNetwork(rotation_grid(256), {1: 7, 2: 99})
+    network = PeakedRotationNetwork(rotation_grid(256), {1: 7, 2: 99})
     # The first stage lists the classes in another order: the stage maps them by name.
     stage = RotationStage(network, info, ["bunny", "gear"])
     segment = np.random.default_rng(3).normal([0, 0, 1], 0.01, (50, 3))

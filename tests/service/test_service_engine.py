@@ -11,7 +11,7 @@ import pytest
 from service_testlib import CX, CY, DEPTH_SCALE, FX, FY, render_scene
 
 from service.core.engine import InferenceEngine, Intrinsics, ModelUnavailable, warmup_cloud
-from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge
+from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge, TimedOut
 from service.grpc_api.mailbox import LatestMailbox
 from service.settings import Settings, available_cpus, shipped_model_path
 from slprnet.pipeline.config import PostprocessConfig
@@ -127,7 +127,9 @@ def test_request_timeout_cancels_queued_work(transport_model) -> None:
     try:
         e.submit(lambda: (gate.wait(10), EstimateResult([], {}))[1])
         start = time.perf_counter()
-        with pytest.raises(Overloaded, match=r"did not finish within 0.2 s \(it was waiting for a worker\)"):
+        with pytest.raises(
+            TimedOut, match=r"did not finish within its 0.2 s deadline \(it was waiting for a worker\)"
+        ):
             asyncio.run(e.estimate_cloud_async(np.zeros((100, 3), np.float32)))
         assert time.perf_counter() - start < 2
     finally:
