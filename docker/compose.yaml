@@ -29,8 +29,12 @@ services:
       SLPRNET_API_KEY: ${SLPRNET_API_KEY:-}
       # Serve your own model instead of the shipped one: mount it and point at it, e.g.
       #   SLPRNET_MODEL_PATH: /models/my_model.onnx      (with the volume below)
+      # TLS on both ports (the healthcheck then probes over HTTPS), with the certificate mounted below:
+      #   SLPRNET_TLS_CERT: /tls/server.pem
+      #   SLPRNET_TLS_KEY: /tls/server.key
     # volumes:
     #   - ./models:/models:ro
+    #   - ./tls:/tls:ro
     read_only: true
     tmpfs:
       - /tmp

@@ -67,7 +67,8 @@ def create_app(settings: Settings | None = None, engine: InferenceEngine | None 
 
 
 def build_openapi(app: FastAPI) -> dict[str, Any]:
-    """FastAPI's document, completed with the schemas of raw bodies and with problem+json-only errors."""
+    """FastAPI's document, completed with the schemas of raw bodies and with problem+json-only errors, its
+    security as the app's settings configure it (an API key required only where one is set)."""
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
     for model in (PointsBody, Problem):
@@ -88,4 +89,11 @@ def build_openapi(app: FastAPI) -> dict[str, Any]:
                 }
     for unused in ("HTTPValidationError", "ValidationError"):
         schemas.pop(unused, None)
+    settings: Settings = app.state.settings
+    if settings.api_key is None:
+        # The document says what this server enforces: without a key, no operation requires one (the
+        # scheme stays described, for a server started with SLPRNET_API_KEY).
+        for path in doc.get("paths", {}).values():
+            for operation in path.values():
+                operation.pop("security", None)
     return doc

@@ -22,6 +22,7 @@ from collections.abc import Iterator
 import uvicorn
 
 from service.core.engine import InferenceEngine, ModelUnavailable
+from service.core.tls import TlsFiles, load_tls
 from service.grpc_api.server import GrpcFrontEnd
 from service.main import create_app
 from service.settings import Settings
@@ -68,8 +69,13 @@ def configure_logging(level: str) -> None:
     logging.getLogger().setLevel(level)
 
 
-async def serve(engine: InferenceEngine, settings: Settings, stop: asyncio.Event | None = None) -> None:
-    """Serve until ``stop`` is set (default: until SIGTERM / SIGINT).
+async def serve(
+    engine: InferenceEngine,
+    settings: Settings,
+    stop: asyncio.Event | None = None,
+    tls: TlsFiles | None = None,
+) -> None:
+    """Serve until ``stop`` is set (default: until SIGTERM / SIGINT); over TLS with ``tls``.
 
     Raises:
         ModelUnavailable: the warm-up failed, or the engine stopped serving (an estimator process died).
@@ -97,11 +103,12 @@ async def serve(engine: InferenceEngine, settings: Settings, stop: asyncio.Event
         access_log=settings.access_log,
         lifespan="off",
         timeout_graceful_shutdown=int(settings.shutdown_grace_s) or None,
+        **(tls.uvicorn_options() if tls is not None else {}),
     )
     http = _Server(config)
     sock = bind_http_socket(settings.http_host, settings.http_port)
     try:
-        grpc_server = GrpcFrontEnd(engine, settings)
+        grpc_server = GrpcFrontEnd(engine, settings, tls)
     except OSError:
         sock.close()
         raise
@@ -115,9 +122,11 @@ async def serve(engine: InferenceEngine, settings: Settings, stop: asyncio.Event
             await asyncio.sleep(0.01)
         http_port = sock.getsockname()[1]
         log.info(
-            "listening: HTTP on %s:%d, gRPC on %s:%d",
+            "listening: %s on %s:%d, gRPC%s on %s:%d",
+            "HTTP" if tls is None else "HTTPS",
             settings.http_host,
             http_port,
+            "" if tls is None else (" with mutual TLS" if tls.mutual else " with TLS"),
             settings.grpc_host,
             grpc_server.port,
         )
@@ -149,12 +158,15 @@ def run(settings: Settings) -> None:
     """Load the model and serve until SIGTERM / SIGINT (what ``slprnet serve`` does).
 
     Raises:
+        TlsError: a TLS file is unreadable or the key does not match the certificate (before the model
+            loads).
         ModelUnavailable: the model is missing, corrupt, of unknown classes, or fails its warm-up.
     """
     configure_logging(settings.log_level)
+    tls = load_tls(settings)
     engine = InferenceEngine.load(settings)
     try:
-        asyncio.run(serve(engine, settings))
+        asyncio.run(serve(engine, settings, tls=tls))
     except ModelUnavailable:
         raise
     finally:

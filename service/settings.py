@@ -117,6 +117,10 @@ class Settings(BaseSettings):
             <slprnet.pipeline.config.PostprocessConfig.hypotheses>`).
         pose_fallback_score: a part whose best pose from the hypotheses scores below this is searched
             again from ``pose_search_starts`` uniform starts (0: never).
+        tls_cert, tls_key: PEM certificate chain and private key: both front ends speak TLS only (HTTPS,
+            gRPC with TLS) when set; both or neither (:mod:`service.core.tls`).
+        tls_client_ca: PEM bundle of the CAs client certificates must chain to: mutual TLS, a client
+            without a valid certificate fails the handshake (needs ``tls_cert``).
         default_roi: the crop of a cloud or depth image sent without an ``roi``: ``model`` (the box the
             model's training clouds were cropped to, the bin's cavity of its training cell, if it has one),
             ``none``, or six comma-separated numbers ``xmin,ymin,zmin,xmax,ymax,zmax`` (camera frame,
@@ -167,6 +171,9 @@ class Settings(BaseSettings):
     pose_rotation_stage: bool = True
     pose_hypotheses: int = Field(default=PostprocessConfig().hypotheses, ge=1, le=64)
     pose_fallback_score: float = Field(default=PostprocessConfig().fallback_score, ge=0.0, le=1.0)
+    tls_cert: Path | None = None
+    tls_key: Path | None = None
+    tls_client_ca: Path | None = None
     default_roi: str = "model"
 
     @field_validator("processes")
@@ -192,6 +199,10 @@ class Settings(BaseSettings):
                 "process estimates one request at a time, so processes is the concurrency; leave "
                 "max_concurrent unset"
             )
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: set both (TLS) or neither (plain)")
+        if self.tls_client_ca is not None and self.tls_cert is None:
+            raise ValueError("tls_client_ca (mutual TLS) needs tls_cert and tls_key")
         concurrency = self.concurrency
         if self.stream_frames_in_flight is not None and self.stream_frames_in_flight > concurrency:
             raise ValueError(
@@ -230,6 +241,11 @@ class Settings(BaseSettings):
     @classmethod
     def _upper(cls, value: object) -> object:
         return value.upper() if isinstance(value, str) else value
+
+    @field_validator("tls_cert", "tls_key", "tls_client_ca", mode="before")
+    @classmethod
+    def _empty_path_is_none(cls, value: object) -> object:
+        return None if value == "" else value
 
     @field_validator("api_key", mode="before")
     @classmethod

@@ -13,7 +13,9 @@ import asyncio
 import dataclasses
 import io
 import math
+import os
 import random
+import ssl
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any, TypeVar
 from urllib.parse import urlsplit
@@ -30,6 +32,7 @@ __all__ = [
     "Intrinsics",
     "Prepared",
     "RetryPolicy",
+    "TlsConfig",
     "encode_cloud",
     "encode_depth",
     "parse_endpoint",
@@ -238,6 +241,53 @@ async def retrying(policy: RetryPolicy, attempt: Callable[[], Awaitable[T]]) -> 
 
 
 @dataclasses.dataclass(frozen=True)
+class TlsConfig:
+    """The PEM files of a TLS connection, read once (gRPC takes bytes, ``ssl`` takes paths).
+
+    Attributes:
+        ca_bundle: the CAs the server's certificate must chain to (None: the system's trust store).
+        client_cert, client_key: the client's certificate chain and key for mutual TLS, or None.
+    """
+
+    ca_bundle: str | None = None
+    client_cert: str | None = None
+    client_key: str | None = None
+
+    @staticmethod
+    def _read(what: str, path: str | None) -> bytes | None:
+        if path is None:
+            return None
+        try:
+            with open(path, "rb") as f:
+                return f.read()
+        except OSError as exc:
+            raise ValueError(f"cannot read the {what} {path}: {exc.strerror or exc}") from None
+
+    def pem(self) -> tuple[bytes | None, bytes | None, bytes | None]:
+        """``(ca_bundle, client_cert, client_key)`` as bytes (None where not given)."""
+        return (
+            self._read("CA bundle", self.ca_bundle),
+            self._read("client certificate", self.client_cert),
+            self._read("client key", self.client_key),
+        )
+
+    def ssl_context(self) -> ssl.SSLContext:
+        """A client context that verifies the server against ``ca_bundle`` and presents the client
+        certificate, if any."""
+        self.pem()  # unreadable files fail here with the path, not inside ssl
+        context = ssl.create_default_context(cafile=self.ca_bundle)
+        if self.client_cert is not None:
+            try:
+                context.load_cert_chain(self.client_cert, self.client_key)
+            except ssl.SSLError as exc:
+                raise ValueError(
+                    f"the client key {self.client_key} does not match the client certificate "
+                    f"{self.client_cert}, or one of them is malformed ({exc.reason or exc})"
+                ) from None
+        return context
+
+
+@dataclasses.dataclass(frozen=True)
 class ClientConfig:
     """What a client was made with, checked: the transports are built from it."""
 
@@ -247,10 +297,19 @@ class ClientConfig:
     timeout: float
     policy: RetryPolicy
     user_agent: str
+    tls: TlsConfig = TlsConfig()
 
     @classmethod
     def parse(
-        cls, url: str, api_key: str | None, timeout: float, retries: int, backoff: float, max_backoff: float
+        cls,
+        url: str,
+        api_key: str | None,
+        timeout: float,
+        retries: int,
+        backoff: float,
+        max_backoff: float,
+        ca_bundle: str | os.PathLike[str] | None = None,
+        client_cert: tuple[str | os.PathLike[str], str | os.PathLike[str]] | None = None,
     ) -> ClientConfig:
         from slprnet_client import __version__
 
@@ -258,7 +317,19 @@ class ClientConfig:
         if not (math.isfinite(float(timeout)) and timeout > 0):
             raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
         policy = RetryPolicy(retries=int(retries), backoff=float(backoff), max_backoff=float(max_backoff))
-        return cls(url, endpoint, api_key or None, float(timeout), policy, f"slprnet-client/{__version__}")
+        if (ca_bundle is not None or client_cert is not None) and not endpoint.secure:
+            raise ValueError(f"ca_bundle and client_cert are for TLS: use https:// or grpcs://, not {url!r}")
+        if client_cert is not None and (not isinstance(client_cert, tuple) or len(client_cert) != 2):
+            raise ValueError(f"client_cert must be a (certificate, key) pair of paths, got {client_cert!r}")
+        tls = TlsConfig(
+            None if ca_bundle is None else os.fspath(ca_bundle),
+            None if client_cert is None else os.fspath(client_cert[0]),
+            None if client_cert is None else os.fspath(client_cert[1]),
+        )
+        tls.pem()  # a wrong path fails when the client is made, naming it
+        return cls(
+            url, endpoint, api_key or None, float(timeout), policy, f"slprnet-client/{__version__}", tls
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import Any
 
 import grpc
 
-from slprnet_client._common import MAX_MESSAGE_BYTES, ClientConfig, Endpoint, Prepared, retrying
+from slprnet_client._common import MAX_MESSAGE_BYTES, ClientConfig, Endpoint, Prepared, TlsConfig, retrying
 from slprnet_client._proto import pose_estimation_pb2 as pb
 from slprnet_client._proto import pose_estimation_pb2_grpc as pb_grpc
 from slprnet_client.errors import PoseServiceError
@@ -157,10 +157,14 @@ def _stream_result(reply: Any) -> StreamResult:
     )
 
 
-def _channel(endpoint: Endpoint) -> Any:
+def _channel(endpoint: Endpoint, tls: TlsConfig) -> Any:
     target = endpoint.host_port
     if endpoint.secure:
-        return grpc.aio.secure_channel(target, grpc.ssl_channel_credentials(), options=CHANNEL_OPTIONS)
+        ca, cert, key = tls.pem()
+        credentials = grpc.ssl_channel_credentials(
+            root_certificates=ca, private_key=key, certificate_chain=cert
+        )
+        return grpc.aio.secure_channel(target, credentials, options=CHANNEL_OPTIONS)
     return grpc.aio.insecure_channel(target, options=CHANNEL_OPTIONS)
 
 
@@ -172,7 +176,7 @@ class GrpcTransport:
         self.timeout = config.timeout
         self.policy = config.policy
         self.metadata = ((API_KEY_METADATA, config.api_key),) if config.api_key else ()
-        self.channel = _channel(config.endpoint)
+        self.channel = _channel(config.endpoint, config.tls)
         self.stub = pb_grpc.PoseEstimationStub(self.channel)
         req, resp = _health_messages()
         self._health = self.channel.unary_unary(

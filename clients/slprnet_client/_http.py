@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import email.utils
 import math
+import ssl
 import time
 from typing import Any
 
@@ -73,6 +74,17 @@ def _transport_error(exc: httpx.HTTPError, base: str, timeout: float) -> PoseSer
     if isinstance(exc, httpx.TimeoutException):
         return PoseServiceError(
             f"no answer from {base} within {timeout:g} s ({type(exc).__name__})", code="DEADLINE_EXCEEDED"
+        )
+    cause: BaseException | None = exc
+    while cause is not None and not isinstance(cause, ssl.SSLError):
+        cause = cause.__cause__ or cause.__context__
+    if cause is not None:
+        # Not retried: a certificate the client does not trust (or a server that wants one from the
+        # client) fails the same way every time.
+        return PoseServiceError(
+            f"the TLS handshake with {base} failed: {getattr(cause, 'reason', None) or cause} (check the "
+            "client's ca_bundle and, for a server that requires client certificates, its client_cert)",
+            code="UNAUTHENTICATED",
         )
     return PoseServiceError(f"cannot reach {base}: {exc or type(exc).__name__}", code="UNAVAILABLE")
 
@@ -139,7 +151,10 @@ class HttpTransport:
         self.timeout = config.timeout
         self.policy = config.policy
         self.client = httpx.AsyncClient(
-            base_url=self.base, headers=_headers(config.api_key, config.user_agent), timeout=self.timeout
+            base_url=self.base,
+            headers=_headers(config.api_key, config.user_agent),
+            timeout=self.timeout,
+            verify=config.tls.ssl_context() if config.endpoint.secure else True,
         )
 
     async def close(self) -> None:

@@ -25,6 +25,7 @@ import asyncio
 import dataclasses
 import functools
 import hashlib
+import os
 import threading
 import time
 import uuid
@@ -69,8 +70,12 @@ class _ClientBase:
         retries: int = 3,
         backoff: float = 0.25,
         max_backoff: float = 8.0,
+        ca_bundle: str | os.PathLike[str] | None = None,
+        client_cert: tuple[str | os.PathLike[str], str | os.PathLike[str]] | None = None,
     ) -> None:
-        self._open(ClientConfig.parse(url, api_key, timeout, retries, backoff, max_backoff))
+        self._open(
+            ClientConfig.parse(url, api_key, timeout, retries, backoff, max_backoff, ca_bundle, client_cert)
+        )
 
     config: ClientConfig
 
@@ -300,6 +305,9 @@ class PoseClient(_ClientBase):
         retries: retries of a call that failed for a retryable reason (0 = none).
         backoff: first retry delay in seconds; doubles with every retry.
         max_backoff: cap of the exponential delay (a longer ``Retry-After`` still wins).
+        ca_bundle: PEM file of the CAs the server's certificate must chain to (``https://`` and
+            ``grpcs://``; default: the system's trust store).
+        client_cert: ``(certificate, key)`` PEM files for a server that requires client certificates.
 
     Use as a context manager, or call :meth:`close`. One client may be used from several threads.
     """

@@ -104,6 +104,13 @@ spec:
                   name: slprnet-api-key
                   key: api-key
                   optional: true
+            # TLS on both ports: a kubernetes.io/tls Secret mounted at /tls (see the volume below), and
+            # `scheme: HTTPS` on the three probes. With SLPRNET_TLS_CLIENT_CA (mutual TLS) the kubelet has
+            # no client certificate: probe with tcpSocket instead.
+            # - name: SLPRNET_TLS_CERT
+            #   value: /tls/tls.crt
+            # - name: SLPRNET_TLS_KEY
+            #   value: /tls/tls.key
           resources:
             # Requests equal limits with whole CPUs: Guaranteed QoS, and the kubelet's static CPU manager
             # (where enabled) pins the pod to two exclusive cores.
@@ -150,7 +157,13 @@ spec:
             # Large multipart uploads spool to /tmp; the root filesystem stays read-only.
             - name: tmp
               mountPath: /tmp
+            # - name: tls
+            #   mountPath: /tls
+            #   readOnly: true
       volumes:
         - name: tmp
           emptyDir:
             sizeLimit: 256Mi
+        # - name: tls
+        #   secret:
+        #     secretName: slprnet-tls      # kubectl create secret tls slprnet-tls --cert=... --key=...

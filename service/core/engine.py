@@ -9,14 +9,9 @@ ICP) is :class:`slprnet.pipeline.estimator.PoseEstimator`'s; this module adds wh
   client does not pay for lazy initialisation (allocator growth, surface sampling of every class);
 - estimator processes (``processes > 1``, :mod:`service.core.processes`): the estimates run in worker
   processes pinned to their share of the CPUs instead of in this process's threads;
-- admission: ``max_concurrent`` worker threads (``processes`` of them with estimator processes) and at
-  most ``max_queue`` requests waiting for them. A
-  request beyond that is refused at once with :class:`~service.core.errors.Overloaded` (HTTP 503 with
-  ``Retry-After``, gRPC RESOURCE_EXHAUSTED) instead of joining an unbounded queue;
-- deadlines: each request has one, the client's (HTTP ``timeout``, the gRPC deadline) or at most
-  ``request_timeout_s``; its estimate checks it between steps (:mod:`slprnet.pipeline.deadline`) and stops
-  when it passes, and the answer is :class:`~service.core.errors.TimedOut` (504 / DEADLINE_EXCEEDED). A
-  server shutting down brings every live deadline forward to the end of ``shutdown_grace_s``;
+- admission and deadlines (:mod:`service.core.admission`): ``max_concurrent`` worker threads (``processes``
+  of them with estimator processes), at most ``max_queue`` requests waiting, each request with a deadline
+  (the client's, at most ``request_timeout_s``) that its estimate stops at (504 / DEADLINE_EXCEEDED);
 - tracking between requests: a request naming a ``track_id`` starts from the poses of the newest answered
   request with that id and leaves its own for the next (:mod:`service.core.tracks`);
 - timings: ``timing_ms`` of the estimator plus ``decode`` (transport decoding, measured by the caller) and
@@ -28,13 +23,11 @@ Bad input surfaces from the pipeline as ``ValueError`` and becomes :class:`~serv
 
 from __future__ import annotations
 
-import asyncio
 import concurrent.futures
 import dataclasses
 import logging
 import threading
 import time
-import weakref
 from collections.abc import Callable
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
@@ -43,7 +36,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge, TimedOut
+from service.core.admission import Admission
+from service.core.errors import InvalidInput, NotReady, PayloadTooLarge, TimedOut
 from service.core.metrics import ServiceMetrics
 from service.core.model import ModelUnavailable as ModelUnavailable  # re-exported, as is warmup_cloud
 from service.core.model import build_estimator, warm_up_estimator
@@ -122,19 +116,12 @@ class InferenceEngine:
         self.processes = processes
         # Each estimator process estimates one request at a time.
         self.concurrency = settings.max_concurrent if processes is None else processes.processes
-        self._executor = concurrent.futures.ThreadPoolExecutor(
-            max_workers=self.concurrency, thread_name_prefix="slprnet-infer"
-        )
+        self.admission = Admission(self.concurrency, settings, self.metrics)
         self._lock = threading.Lock()
-        self._pending = 0  # submitted and not finished (running + queued)
-        self._running = 0
         self._ready = False
         self._draining = False
         self._closed = False
         self._broken = False
-        # The deadlines of the requests admitted and not answered, brought forward at shutdown.
-        self._deadlines: weakref.WeakSet[Deadline] = weakref.WeakSet()
-        self._grace_until: float | None = None
         # Called (from any thread) when the engine can no longer serve: the runner stops the server.
         self.on_fatal: Callable[[], None] | None = None
         self.tracks = TrackStore(settings.request_tracks, settings.request_track_ttl_s)
@@ -250,22 +237,12 @@ class InferenceEngine:
             },
         }
 
-    def load_state(self) -> dict[str, int]:
-        """Current ``running`` and ``queued`` estimates."""
-        with self._lock:
-            return {"running": self._running, "queued": self._pending - self._running}
-
-    def idle_workers(self) -> int:
-        """Workers with nothing to do now (no request running or queued for them)."""
-        with self._lock:
-            return max(self.concurrency - self._pending, 0)
-
     # -- admission ----------------------------------------------------------------------------------
 
     def submit(
         self, fn: Callable[..., EstimateResult], *args: Any
     ) -> concurrent.futures.Future[EstimateResult]:
-        """Run ``fn(*args)`` on a worker if there is room; returns its future.
+        """Run ``fn(*args)`` on a worker if the engine is ready and there is room (:class:`Admission`).
 
         Raises:
             NotReady: not warmed up yet, or shutting down.
@@ -279,90 +256,7 @@ class InferenceEngine:
             self.metrics.rejected.labels(reason="not_ready").inc()
             state = "shutting down" if self._closed else "warming up"
             raise NotReady(f"the service is {state}; retry in {retry} s", retry_after_s=retry)
-        capacity = self.concurrency + self.settings.max_queue
-        with self._lock:
-            if self._pending >= capacity:
-                self.metrics.rejected.labels(reason="overloaded").inc()
-                raise Overloaded(
-                    f"overloaded: {self._running} requests running and {self._pending - self._running} "
-                    f"queued (limits: {self.concurrency} concurrent, {self.settings.max_queue} "
-                    f"queued); retry in {retry} s",
-                    retry_after_s=retry,
-                )
-            self._pending += 1
-            self.metrics.queued.set(self._pending - self._running)
-        submitted = time.perf_counter()
-        try:
-            future = self._executor.submit(self._run, fn, args, submitted)
-        except RuntimeError:  # executor shut down between the readiness check and here
-            self._finished(None)
-            raise NotReady("the service is shutting down", retry_after_s=retry) from None
-        future.add_done_callback(self._finished)
-        return future
-
-    def _finished(self, _future: object) -> None:
-        with self._lock:
-            self._pending -= 1
-            self.metrics.queued.set(self._pending - self._running)
-
-    def _run(
-        self, fn: Callable[..., EstimateResult], args: tuple[Any, ...], submitted: float
-    ) -> EstimateResult:
-        queue_ms = (time.perf_counter() - submitted) * 1000.0
-        with self._lock:
-            self._running += 1
-            self.metrics.inflight.set(self._running)
-            self.metrics.queued.set(self._pending - self._running)
-        try:
-            result = fn(*args)
-        finally:
-            with self._lock:
-                self._running -= 1
-                self.metrics.inflight.set(self._running)
-        result.timing_ms["queue"] = queue_ms
-        return result
-
-    def deadline(self, timeout_s: float | None = None) -> Deadline:
-        """A request's deadline: ``timeout_s`` (the client's) or ``request_timeout_s``, whichever is
-        sooner, and no later than the end of the shutdown grace once the server is stopping.
-
-        Raises:
-            InvalidInput: ``timeout_s`` is not a positive number.
-        """
-        budget = self.settings.request_timeout_s
-        if timeout_s is not None:
-            if not timeout_s > 0:
-                raise InvalidInput(f"timeout must be a positive number of seconds, got {timeout_s!r}")
-            budget = min(budget, float(timeout_s))
-        deadline = Deadline.within(budget)
-        with self._lock:
-            if self._grace_until is not None:
-                deadline.tighten(self._grace_until)
-            self._deadlines.add(deadline)
-        return deadline
-
-    def _timeout_error(self, deadline: Deadline, cancelled: bool) -> TimedOut:
-        self.metrics.rejected.labels(reason="timeout").inc()
-        where = "waiting for a worker" if cancelled else "running; its estimate stops at its next step"
-        return TimedOut(
-            f"the request did not finish within its {deadline.budget_s:g} s deadline (it was {where})"
-        )
-
-    def wait(self, future: concurrent.futures.Future[EstimateResult], deadline: Deadline) -> EstimateResult:
-        """Block for ``future``'s result until ``deadline``."""
-        try:
-            return future.result(timeout=max(deadline.remaining(), 0.0))
-        except concurrent.futures.TimeoutError:
-            raise self._timeout_error(deadline, future.cancel()) from None
-
-    async def wait_async(
-        self, future: concurrent.futures.Future[EstimateResult], deadline: Deadline
-    ) -> EstimateResult:
-        """Await ``future``'s result until ``deadline``."""
-        try:
-            return await asyncio.wait_for(asyncio.wrap_future(future), max(deadline.remaining(), 0.0))
-        except TimeoutError:
-            raise self._timeout_error(deadline, future.cancelled()) from None
+        return self.admission.submit(fn, *args)
 
     # -- estimates ----------------------------------------------------------------------------------
 
@@ -443,9 +337,9 @@ class InferenceEngine:
         self, points: np.ndarray, options: EstimateOptions, deadline: Deadline | None = None
     ) -> concurrent.futures.Future[EstimateResult]:
         """Admit an estimate on ``points`` (N, 3) and return its future (see :meth:`submit`); ``deadline``
-        defaults to :meth:`deadline`'s."""
+        defaults to :meth:`Admission.deadline`'s."""
         self._check_cloud_size(points)
-        return self.submit(self._cloud_now, points, options, deadline or self.deadline())
+        return self.submit(self._cloud_now, points, options, deadline or self.admission.deadline())
 
     def submit_depth(
         self,
@@ -458,7 +352,7 @@ class InferenceEngine:
         """Admit an estimate on a depth image (H, W) and return its future (see :meth:`submit_cloud`)."""
         self._check_depth_size(depth)
         return self.submit(
-            self._depth_now, depth, intrinsics, depth_scale, options, deadline or self.deadline()
+            self._depth_now, depth, intrinsics, depth_scale, options, deadline or self.admission.deadline()
         )
 
     def _begin_track(
@@ -496,12 +390,14 @@ class InferenceEngine:
             PayloadTooLarge: more than ``max_points`` points.
             InvalidInput: the pipeline rejected the cloud or the options, or a malformed ``track_id``.
             NotReady, Overloaded: see :meth:`submit`.
-            TimedOut: the request's deadline (:meth:`deadline` of ``timeout_s``) passed.
+            TimedOut: the request's deadline (:meth:`Admission.deadline` of ``timeout_s``) passed.
         """
-        deadline = self.deadline(timeout_s)
+        deadline = self.admission.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
         future = self.submit_cloud(points, opts, deadline)
-        return self._end_track(track_id, ticket, self._finish(self.wait(future, deadline), decode_ms))
+        return self._end_track(
+            track_id, ticket, self._finish(self.admission.wait(future, deadline), decode_ms)
+        )
 
     def estimate_depth(
         self,
@@ -515,10 +411,12 @@ class InferenceEngine:
     ) -> EstimateResult:
         """Instances in a depth image (H, W) in ``depth_scale`` metres per unit, blocking; ``track_id`` as
         and ``timeout_s`` as for :meth:`estimate_cloud`."""
-        deadline = self.deadline(timeout_s)
+        deadline = self.admission.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
         future = self.submit_depth(depth, intrinsics, depth_scale, opts, deadline)
-        return self._end_track(track_id, ticket, self._finish(self.wait(future, deadline), decode_ms))
+        return self._end_track(
+            track_id, ticket, self._finish(self.admission.wait(future, deadline), decode_ms)
+        )
 
     async def estimate_cloud_async(
         self,
@@ -529,10 +427,10 @@ class InferenceEngine:
         timeout_s: float | None = None,
     ) -> EstimateResult:
         """:meth:`estimate_cloud` for asyncio callers (the event loop is never blocked)."""
-        deadline = self.deadline(timeout_s)
+        deadline = self.admission.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
         future = self.submit_cloud(points, opts, deadline)
-        result = await self.wait_async(future, deadline)
+        result = await self.admission.wait_async(future, deadline)
         return self._end_track(track_id, ticket, self._finish(result, decode_ms))
 
     async def estimate_depth_async(
@@ -546,10 +444,10 @@ class InferenceEngine:
         timeout_s: float | None = None,
     ) -> EstimateResult:
         """:meth:`estimate_depth` for asyncio callers."""
-        deadline = self.deadline(timeout_s)
+        deadline = self.admission.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
         future = self.submit_depth(depth, intrinsics, depth_scale, opts, deadline)
-        result = await self.wait_async(future, deadline)
+        result = await self.admission.wait_async(future, deadline)
         return self._end_track(track_id, ticket, self._finish(result, decode_ms))
 
     # -- shutdown -----------------------------------------------------------------------------------
@@ -558,11 +456,7 @@ class InferenceEngine:
         """Report not ready (probes, new requests at the front ends get 503); requests already being
         handled are still admitted and finish, by the end of ``shutdown_grace_s`` at the latest (their
         deadlines are brought forward to it)."""
-        with self._lock:
-            if self._grace_until is None:
-                self._grace_until = time.monotonic() + self.settings.shutdown_grace_s
-                for deadline in list(self._deadlines):
-                    deadline.tighten(self._grace_until)
+        self.admission.begin_grace()
         self._draining = True
         self.metrics.ready.set(0)
 
@@ -570,7 +464,7 @@ class InferenceEngine:
         """Refuse every new estimate and wait for the admitted ones to finish."""
         self.begin_shutdown()
         self._closed = True
-        self._executor.shutdown(wait=True)
+        self.admission.shutdown()
         if self.processes is not None:
             self.processes.close()
         self.estimator.workers.close()

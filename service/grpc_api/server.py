@@ -37,6 +37,7 @@ from grpc_reflection.v1alpha import reflection
 from service.core import decoding
 from service.core.engine import InferenceEngine, Intrinsics
 from service.core.errors import InvalidInput, NotReady, ServiceError, Unavailable
+from service.core.tls import TlsFiles
 from service.core.tracks import TrackStore
 from service.core.views import ModelInfoResponse, PoseResponse
 from service.grpc_api.convert import (
@@ -252,7 +253,7 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             queues like any request), otherwise only below ``depth`` and onto a worker that is idle."""
             if not in_flight:
                 return True
-            return len(in_flight) < depth and self.engine.idle_workers() - starting > 0
+            return len(in_flight) < depth and self.engine.admission.idle_workers() - starting > 0
 
         def retrieve(task: asyncio.Task[Any]) -> None:
             # A frame's unexpected error ends the stream when its turn comes; one cancelled behind it is
@@ -377,7 +378,7 @@ class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
 class GrpcFrontEnd:
     """The gRPC server with the pose service, health and reflection; start/stop from the event loop."""
 
-    def __init__(self, engine: InferenceEngine, settings: Settings) -> None:
+    def __init__(self, engine: InferenceEngine, settings: Settings, tls: TlsFiles | None = None) -> None:
         self.engine = engine
         self.settings = settings
         key = settings.api_key_bytes()
@@ -396,7 +397,10 @@ class GrpcFrontEnd:
         )
         address = f"{settings.grpc_host}:{settings.grpc_port}"
         try:
-            self.port = self.server.add_insecure_port(address)
+            if tls is None:
+                self.port = self.server.add_insecure_port(address)
+            else:
+                self.port = self.server.add_secure_port(address, tls.grpc_credentials())
         except RuntimeError as exc:  # grpcio reports a failed bind as RuntimeError
             raise OSError(f"cannot bind the gRPC server to {address}: {exc}") from None
         if self.port == 0:  # older grpcio: 0 instead of an exception

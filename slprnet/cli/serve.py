@@ -1,8 +1,8 @@
 """``slprnet serve``: the HTTP + gRPC pose service with the shipped model by default.
 
 Every option falls back to its ``SLPRNET_*`` environment variable (:class:`service.settings.Settings`),
-then to the default. A missing or unusable model exits with status 2 and a one-line reason; nothing is
-served.
+then to the default. A missing or unusable model, or an unreadable or mismatched TLS file, exits with
+status 2 and a one-line reason; nothing is served.
 """
 
 from __future__ import annotations
@@ -39,6 +39,9 @@ _OPTIONS: list[tuple[str, str, type, str]] = [
         "frames of one camera stream estimated side by side, while workers are idle (default: --processes)",
     ),
     ("--log-level", "log_level", str, "DEBUG, INFO, WARNING or ERROR (default INFO)"),
+    ("--tls-cert", "tls_cert", Path, "PEM certificate chain: HTTPS and gRPC with TLS (with --tls-key)"),
+    ("--tls-key", "tls_key", Path, "PEM private key of --tls-cert"),
+    ("--tls-client-ca", "tls_client_ca", Path, "PEM CA bundle of client certificates: mutual TLS"),
 ]
 
 
@@ -97,11 +100,12 @@ def _settings(args: argparse.Namespace) -> Any:
 def _serve(args: argparse.Namespace) -> int:
     settings = _settings(args)
     from service.core.engine import ModelUnavailable
+    from service.core.tls import TlsError
     from service.runner import run
 
     try:
         run(settings)
-    except ModelUnavailable as exc:
+    except (ModelUnavailable, TlsError) as exc:
         raise CliError(f"cannot serve: {exc}") from None
     except OSError as exc:
         raise CliError(f"cannot serve: {exc}") from None

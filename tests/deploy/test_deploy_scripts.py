@@ -45,6 +45,8 @@ def test_probe_url_from_the_service_settings() -> None:
         healthcheck.probe_url("/healthz", {"SLPRNET_HTTP_HOST": "10.1.2.3"}) == "http://10.1.2.3:8000/healthz"
     )
     assert healthcheck.probe_url("/healthz", {"SLPRNET_HTTP_HOST": "::1"}) == "http://[::1]:8000/healthz"
+    tls = {"SLPRNET_TLS_CERT": "/tls/server.pem", "SLPRNET_HTTP_PORT": "8443"}
+    assert healthcheck.probe_url("/readyz", tls) == "https://127.0.0.1:8443/readyz"
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):

@@ -75,3 +75,20 @@ def test_openapi_documents_the_contract() -> None:
     timing = doc["components"]["schemas"]["Timing"]["properties"]
     assert {"preprocess", "inference", "postprocess", "icp", "total"} <= set(timing)
     assert doc["components"]["securitySchemes"]["APIKeyHeader"]["name"] == "X-API-Key"
+
+
+def test_the_document_requires_a_key_only_where_one_is_configured() -> None:
+    """Without SLPRNET_API_KEY no operation requires one (the server answers without it); with a key, the
+    estimates and the model description do, and health and metrics never."""
+    from pydantic import SecretStr
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    def required(doc: dict) -> set[str]:
+        return {path for path, ops in doc["paths"].items() for op in ops.values() if op.get("security")}
+
+    assert required(create_app(Settings.model_construct()).openapi()) == set()
+    keyed = create_app(Settings.model_construct(api_key=SecretStr("k"))).openapi()
+    assert required(keyed) == {"/v1/poses", "/v1/poses/depth", "/v1/models"}
+    assert keyed["paths"]["/v1/models"]["get"]["security"] == [{"APIKeyHeader": []}]

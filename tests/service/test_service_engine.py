@@ -105,9 +105,9 @@ def test_admission_refuses_beyond_queue(engine) -> None:
     queued = engine.submit_cloud(scene.points, EstimateOptions(icp=False))
     try:
         deadline = time.monotonic() + 5
-        while engine.load_state()["running"] == 0 and time.monotonic() < deadline:
+        while engine.admission.load_state()["running"] == 0 and time.monotonic() < deadline:
             time.sleep(0.01)  # the worker thread picks the blocker up
-        assert engine.load_state() == {"running": 1, "queued": 1}
+        assert engine.admission.load_state() == {"running": 1, "queued": 1}
         start = time.perf_counter()
         with pytest.raises(Overloaded, match="1 requests running and 1 queued") as info:
             engine.estimate_cloud(scene.points)
@@ -117,7 +117,7 @@ def test_admission_refuses_beyond_queue(engine) -> None:
         gate.set()
     assert blocker.result(10).instances is not None
     assert queued.result(10).timing_ms["queue"] > 0
-    assert engine.load_state() == {"running": 0, "queued": 0}
+    assert engine.admission.load_state() == {"running": 0, "queued": 0}
 
 
 def test_request_timeout_cancels_queued_work(transport_model) -> None:
