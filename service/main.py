@@ -12,8 +12,9 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from service.api import health, metrics, models, poses
+from service.api import health, kserve, metrics, models, poses
 from service.api.errors import PROBLEM_JSON, install_error_handlers
+from service.api.kserve import InferRequest
 from service.api.middleware import BodyLimitMiddleware, RequestContextMiddleware
 from service.api.schemas import PointsBody, Problem
 from service.core.engine import InferenceEngine
@@ -51,7 +52,7 @@ def create_app(settings: Settings | None = None, engine: InferenceEngine | None 
     app.state.engine = engine
     app.state.metrics = engine.metrics if engine is not None else ServiceMetrics()
     install_error_handlers(app)
-    for module in (poses, models, health, metrics):
+    for module in (poses, models, health, kserve, metrics):
         app.include_router(module.router)
     # Starlette runs the middleware added last first: request ids exist before a body is refused.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
@@ -71,8 +72,10 @@ def build_openapi(app: FastAPI) -> dict[str, Any]:
     security as the app's settings configure it (an API key required only where one is set)."""
     doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
     schemas = doc.setdefault("components", {}).setdefault("schemas", {})
-    for model in (PointsBody, Problem):
-        schemas[model.__name__] = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    for model in (PointsBody, Problem, InferRequest):
+        schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(schema.pop("$defs", {}))  # nested models become components of their own
+        schemas[model.__name__] = schema
     for path in doc.get("paths", {}).values():
         for operation in path.values():
             for status, response in operation.get("responses", {}).items():

@@ -79,7 +79,7 @@ def test_openapi_documents_the_contract() -> None:
 
 def test_the_document_requires_a_key_only_where_one_is_configured() -> None:
     """Without SLPRNET_API_KEY no operation requires one (the server answers without it); with a key, the
-    estimates and the model description do, and health and metrics never."""
+    estimates and the model descriptions do (v1 and KServe v2), and health, metrics and /v2 never."""
     from pydantic import SecretStr
 
     from service.main import create_app
@@ -90,5 +90,12 @@ def test_the_document_requires_a_key_only_where_one_is_configured() -> None:
 
     assert required(create_app(Settings.model_construct()).openapi()) == set()
     keyed = create_app(Settings.model_construct(api_key=SecretStr("k"))).openapi()
-    assert required(keyed) == {"/v1/poses", "/v1/poses/depth", "/v1/models"}
+    assert required(keyed) == {
+        "/v1/poses",
+        "/v1/poses/depth",
+        "/v1/models",
+        "/v2/models/{model_name}",
+        "/v2/models/{model_name}/ready",
+        "/v2/models/{model_name}/infer",
+    }
     assert keyed["paths"]["/v1/models"]["get"]["security"] == [{"APIKeyHeader": []}]
