@@ -129,6 +129,7 @@ class SlprnetDetector:
             "icp_method": icp.method,
             "search_starts": icp.search_starts if self.options.icp else 0,
             "search_keep": icp.search_keep,
+            "search_refine_factors": list(icp.search_refine_factors),
             "search_iterations": icp.search_iterations,
             "search_self_occlusion": icp.search_self_occlusion,
             "convergence_tolerance": icp.convergence_tolerance,
@@ -137,6 +138,10 @@ class SlprnetDetector:
             "alternative_refine_ratio": self.estimator.config.alternative_refine_ratio,
             "alternative_skip_fraction": self.estimator.config.alternative_skip_fraction,
             "passes": self.estimator.config.passes,
+            "rotation_stage": self.estimator.rotation_stage is not None,
+            "hypotheses": self.estimator.config.hypotheses,
+            "fallback_score": self.estimator.config.fallback_score,
+            "fallback_visibility_ratio": self.estimator.config.fallback_visibility_ratio,
             "known_classes": self.known_classes,
             # An ONNX model has the learned sampler fused in.
             "sampler": str(getattr(self.estimator.runner, "sampler", "learned")),

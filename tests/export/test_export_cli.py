@@ -198,7 +198,8 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
         "icp": True,
         "icp_method": "generalized",
         "search_starts": 0,
-        "search_keep": 3,
+        "search_keep": 1,
+        "search_refine_factors": [0.1, 0.05],
         "search_iterations": 100,
         "search_self_occlusion": True,
         "convergence_tolerance": 1e-5,
@@ -207,6 +208,10 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
         "alternative_refine_ratio": 0.5,
         "alternative_skip_fraction": 0.0,
         "passes": 1,
+        "rotation_stage": False,  # the exported test model has no second stage beside it
+        "hypotheses": 8,
+        "fallback_score": 0.5,
+        "fallback_visibility_ratio": 0.8,
         "known_classes": False,
         "sampler": "learned",
         "roi": None,  # the exported test model was not trained on crops

@@ -283,7 +283,7 @@ def test_refinement_skips_candidates_far_behind(catalog, monkeypatch: pytest.Mon
     found = {}
     for ratio in (0.0, 1.0):
         calls.clear()
-        config = IcpConfig(refine_score_ratio=ratio)
+        config = IcpConfig(refine_score_ratio=ratio, search_keep=3)
         outcome = hypotheses.search_instance(scene, R0, t_true, surface, obj.diameter_m, obj.symmetry, config)
         assert outcome is not None and len(outcome.candidates) == config.search_keep
         result = hypotheses.refine_search(scene, outcome, surface, obj.diameter_m, obj.symmetry, config)
