@@ -1,13 +1,16 @@
 """The inference core: a point cloud (or depth image) in, object instances out.
 
-Conventions: camera frame OpenCV optical, metres, poses ``T_camera_object``; see
-:mod:`slprnet.pipeline.types` for the data types, all re-exported here.
+Conventions: camera frame OpenCV optical, metres, poses ``T_camera_object``; the data types are in
+:mod:`slprnet.pipeline.types` (request and answer), :mod:`slprnet.pipeline.model_info` and
+:mod:`slprnet.pipeline.config` (thresholds), all re-exported here.
 
 :class:`PoseEstimator` chains :mod:`~slprnet.pipeline.preprocess` (validate, clean, crop, resample to the
 model's N), the runner (any callable ``points [B, N, 3] float32 -> dict of arrays``: the onnxruntime
 :class:`~slprnet.pipeline.onnx_runner.OnnxRunner` in production, the torch module in training-time
-evaluation), :mod:`~slprnet.pipeline.postprocess` and :mod:`~slprnet.pipeline.refine`. The Python API, the
-evaluation suite and both service front ends call it; none has its own pre- or post-processing.
+evaluation), :mod:`~slprnet.pipeline.postprocess` and the pose search (:mod:`~slprnet.pipeline.search`) or
+plain ICP (:mod:`~slprnet.pipeline.refine`), checking the request's deadline between steps
+(:mod:`~slprnet.pipeline.deadline`). The Python API, the evaluation suite and both service front ends call
+it; none has its own pre- or post-processing.
 
 It is safe to call from several threads at once when the runner is (onnxruntime sessions are).
 """
