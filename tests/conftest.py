@@ -29,6 +29,7 @@ SERVER_FILES = frozenset(
         "demo/test_demo_episode.py",
         "service/test_service_bad_input.py",
         "service/test_service_bench.py",
+        "service/test_service_deadlines.py",
         "service/test_service_e2e.py",
         "service/test_service_grpc.py",
         "service/test_service_http.py",
@@ -36,6 +37,7 @@ SERVER_FILES = frozenset(
         "service/test_service_limits.py",
         "service/test_service_processes.py",
         "service/test_service_schemathesis.py",
+        "service/test_service_tls.py",
     }
 )
 
