@@ -20,18 +20,15 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from slprnet.network.ops import shared_mlp_layers
 from slprnet.network.rotations import euler_to_matrix, rotation_6d_to_matrix
 
 ROTATIONS = ("euler", "6d")
 
 
 def _mlp(in_ch: int, hidden: Sequence[int], out_ch: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for w in hidden:
-        layers += [nn.Conv1d(in_ch, w, 1, bias=False), nn.BatchNorm1d(w), nn.ReLU(inplace=True)]
-        in_ch = w
-    layers.append(nn.Conv1d(in_ch, out_ch, 1))
-    return nn.Sequential(*layers)
+    last = hidden[-1] if hidden else in_ch
+    return nn.Sequential(*shared_mlp_layers(in_ch, hidden), nn.Conv1d(last, out_ch, 1))
 
 
 class PoseHeads(nn.Module):

@@ -11,8 +11,22 @@ on a CPU-only machine nor export to ONNX.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
+from torch import nn
 from torch._higher_order_ops import while_loop
+
+
+def shared_mlp_layers(in_channels: int, widths: Sequence[int]) -> list[nn.Module]:
+    """PointNet's shared MLP over features ``[B, C, N]``: per width a 1x1 ``Conv1d`` (no bias: the batch
+    norm's shift replaces it), ``BatchNorm1d`` and ReLU. A flat list, so that the callers' ``nn.Sequential``
+    keeps its layer indices (the checkpoints' parameter names)."""
+    layers: list[nn.Module] = []
+    for w in widths:
+        layers += [nn.Conv1d(in_channels, w, 1, bias=False), nn.BatchNorm1d(w), nn.ReLU(inplace=True)]
+        in_channels = w
+    return layers
 
 
 def square_distance(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from slprnet.network.ops import farthest_point_sample, gather_features, gather_points, knn
+from slprnet.network.ops import farthest_point_sample, gather_features, gather_points, knn, shared_mlp_layers
 
 
 @dataclass(frozen=True)
@@ -150,13 +150,8 @@ class FeaturePropagation(nn.Module):
 
     def __init__(self, in_channels: int, widths: Sequence[int]) -> None:
         super().__init__()
-        layers: list[nn.Module] = []
-        c = in_channels
-        for w in widths:
-            layers += [nn.Conv1d(c, w, 1, bias=False), nn.BatchNorm1d(w), nn.ReLU(inplace=True)]
-            c = w
-        self.mlp = nn.Sequential(*layers)
-        self.out_channels = c
+        self.mlp = nn.Sequential(*shared_mlp_layers(in_channels, widths))
+        self.out_channels = widths[-1] if widths else in_channels
 
     def forward(
         self, xyz: torch.Tensor, coarse_xyz: torch.Tensor, skip: torch.Tensor, coarse: torch.Tensor

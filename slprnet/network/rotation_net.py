@@ -15,13 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-
-def _conv_stack(widths: Sequence[int], in_ch: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for w in widths:
-        layers += [nn.Conv1d(in_ch, w, 1, bias=False), nn.BatchNorm1d(w), nn.ReLU(inplace=True)]
-        in_ch = w
-    return nn.Sequential(*layers)
+from slprnet.network.ops import shared_mlp_layers
 
 
 class CropRotationNet(nn.Module):
@@ -48,8 +42,8 @@ class CropRotationNet(nn.Module):
             raise ValueError(f"need num_classes >= 1 and grid_size >= 2, got {num_classes}, {grid_size}")
         self.num_classes = num_classes
         self.grid_size = grid_size
-        self.local = _conv_stack(local, 3)
-        self.shape = _conv_stack(shape, 2 * local[-1])
+        self.local = nn.Sequential(*shared_mlp_layers(3, local))
+        self.shape = nn.Sequential(*shared_mlp_layers(2 * local[-1], shape))
         layers: list[nn.Module] = []
         width = shape[-1] + 3 + num_classes
         for w in hidden:

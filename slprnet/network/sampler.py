@@ -43,7 +43,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from slprnet.network.ops import farthest_point_sample, gather_points, knn, square_distance
+from slprnet.network.ops import farthest_point_sample, gather_points, knn, shared_mlp_layers, square_distance
 
 SAMPLERS = ("learned", "fps", "random", "gs")
 
@@ -64,14 +64,6 @@ def normalize_cloud(
     rel = points - centre
     scale = (rel**2).sum(-1).mean(dim=1).clamp_min(eps * eps).sqrt()[:, None, None]
     return rel / scale, centre, scale
-
-
-def _conv1d_block(widths: Sequence[int], in_ch: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for w in widths:
-        layers += [nn.Conv1d(in_ch, w, 1, bias=False), nn.BatchNorm1d(w), nn.ReLU(inplace=True)]
-        in_ch = w
-    return nn.Sequential(*layers)
 
 
 class LearnedSampler(nn.Module):
@@ -97,7 +89,7 @@ class LearnedSampler(nn.Module):
                 f"LearnedSampler: need k >= 1 and encoder widths, got {num_samples}, {encoder_widths}"
             )
         self.num_samples = int(num_samples)
-        self.encoder = _conv1d_block(encoder_widths, 3)
+        self.encoder = nn.Sequential(*shared_mlp_layers(3, encoder_widths))
         layers: list[nn.Module] = []
         in_f = int(encoder_widths[-1])
         for w in decoder_widths:
