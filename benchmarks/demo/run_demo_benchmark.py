@@ -1,9 +1,12 @@
-"""Pick success of the UR5 demo over several seeds: ``python benchmarks/demo/run_demo_benchmark.py``.
+"""Bin clearing by the UR5 demo over seeded episodes, per tool: ``benchmarks/demo/run_demo_benchmark.py``.
 
-Runs demo episodes (``slprnet.demo.episode.run_episode``) on seeds 0, 1, 2, ... until at least
-``--min-picks`` picks were attempted on at least ``--min-seeds`` seeds, then reports the success rate,
-the pose errors and every failed pick with what the simulation saw (fingers closed on the part? lifted?
-delivered?). The goal is >= 90 % over >= 30 picks.
+Runs demo episodes (``slprnet.demo.episode.run_episode``) on seeds 0, 1, 2, ... for each tool of
+``--tools`` (suction and the 2F-85 in one run by default) until at least ``--min-picks`` picks were
+attempted on at least ``--min-seeds`` seeds, then reports per tool the clearance (parts delivered over
+parts at the start), the success per attempt, why every part left was not taken, the time per pick split
+into perception, planning and motion, the pose errors and every failed pick with what the simulation saw
+(the tool on the part? lifted? the seal lost?). ``--also-simulated-poses`` runs the same seeds with the
+simulation's poses after the service's: the robot stack's own ceiling, in the same run.
 
 Pose sources:
 
@@ -14,8 +17,8 @@ Pose sources:
 - ``--robot-stack-only``: the simulation's own poses. This measures grasping, planning and execution
   alone (no perception) and is labelled so in every output; it never stands in for the real number.
 
-Output: ``OUT/summary.json`` and ``OUT/summary.md``, one episode directory per seed (``--out``, default
-``benchmarks/out/demo``, ignored by git).
+Output: ``OUT/summary.json`` and ``OUT/summary.md`` (every tool and pose source), one episode directory
+per tool, pose source and seed (``--out``, default ``benchmarks/out/demo``, ignored by git).
 """
 
 from __future__ import annotations
@@ -33,33 +36,51 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
+    from slprnet.demo.episode_report import time_per_pick
+
     picks = sum(r["picks"] for r in reports)
     successes = sum(r["successes"] for r in reports)
     failures = []
     for r in reports:
         for d in r["picks_detail"]:
             if not d["success"]:
+                grip = d.get("grip", {})
                 failures.append(
                     {
                         "seed": r["seed"],
                         "pick": d["pick"],
                         "class_name": d["target"]["class_name"],
                         "pose_error": d["pose_error"],
-                        "fingers_closed_on_part": d["fingers_closed_on_part"],
+                        "gripped_target": d["gripped_target"],
                         "part_lifted": d["part_lifted"],
+                        "grip": {
+                            k: v for k, v in grip.items() if k in ("reason", "seal_lost", "finger_stall")
+                        },
                         "grasp": d["grasp"],
                     }
                 )
     errors = [d["pose_error"] for r in reports for d in r["picks_detail"] if d["pose_error"]]
+    at_start = sum(r["parts_in_bin_at_start"] for r in reports)
+    delivered = sum(r["parts_in_tote"] for r in reports)
+    left: dict[str, int] = {}
+    for r in reports:
+        for part in r.get("parts_left", []):
+            key = part["reason"].split(" (")[0]
+            left[key] = left.get(key, 0) + 1
+    details = [d for r in reports for d in r["picks_detail"]]
     return {
         "mode": mode,
+        "tool": reports[0]["tool"] if reports else None,
         "episodes": len(reports),
         "seeds": [r["seed"] for r in reports],
+        "parts_at_start": at_start,
+        "delivered": delivered,
+        "clearance": round(delivered / at_start, 4) if at_start else 0.0,
         "picks": picks,
         "successes": successes,
         "success_rate": round(successes / picks, 4) if picks else 0.0,
-        "parts_dropped": sum(r["parts_dropped"] for r in reports),
-        "parts_in_tote": sum(r["parts_in_tote"] for r in reports),
+        "parts_left_by_reason": dict(sorted(left.items(), key=lambda kv: -kv[1])),
+        "recoveries": {k: sum(r["recoveries"][k] for r in reports) for k in ("captures_again", "stirs")},
         "stop_reasons": [r["stop_reason"][:200] for r in reports],
         "pose_errors_of_picked_targets": {
             "n": len(errors),
@@ -68,13 +89,10 @@ def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
             "median_rotation_deg": _median([e["rotation_deg"] for e in errors]),
         },
         "failures": failures,
-        "median_planning_time_s": _median([d["planning_time_s"] for r in reports for d in r["picks_detail"]]),
-        "median_perception_latency_s": _median(
-            [d["perception_latency_ms"] / 1000.0 for r in reports for d in r["picks_detail"]]
-        ),
+        "time_per_pick_s": time_per_pick(details),
+        "episode_wall_s": _median([r["wall_time_s"] for r in reports]),
         "detections_tracked_fraction": _fraction(
-            sum(d.get("detections_tracked", 0) for r in reports for d in r["picks_detail"]),
-            sum(d.get("detections", 0) for r in reports for d in r["picks_detail"]),
+            sum(d.get("detections_tracked", 0) for d in details), sum(d.get("detections", 0) for d in details)
         ),
     }
 
@@ -89,30 +107,34 @@ def _median(values: list[float]) -> float | None:
     return None if not values else round(float(np.median(values)), 3)
 
 
-def markdown(summary: dict[str, Any]) -> str:
+def markdown(summaries: list[dict[str, Any]]) -> str:
     lines = [
-        f"# UR5 demo pick success — {summary['mode']}",
+        "# UR5 demo: bin clearing per tool",
         "",
-        f"{summary['successes']} / {summary['picks']} picks succeeded "
-        f"(**{100 * summary['success_rate']:.1f} %**) over {summary['episodes']} episodes"
-        f" (seeds {summary['seeds']}).",
-        "",
-        f"Parts dropped {summary['parts_dropped']}, delivered to the tote {summary['parts_in_tote']}. "
-        f"Median planning time {summary['median_planning_time_s']} s, median perception latency "
-        f"{summary['median_perception_latency_s']} s, detections tracked "
-        f"{summary['detections_tracked_fraction']}.",
-        "",
-        "| seed | pick | class | fingers on part | lifted | pose error (mm / deg) |",
-        "|---|---|---|---|---|---|",
+        "| tool | poses | episodes | parts at start | delivered | clearance | attempts"
+        " | success per attempt | perception s | planning s | motion s (sim) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for f in summary["failures"]:
-        e = f["pose_error"]
-        err = "unmatched" if e is None else f"{e['translation_mm']} / {e['rotation_deg']}"
+    for s in summaries:
+        t = s["time_per_pick_s"]
         lines.append(
-            f"| {f['seed']} | {f['pick']} | {f['class_name']} | {f['fingers_closed_on_part']}"
-            f" | {f['part_lifted']} | {err} |"
+            f"| {s['tool']} | {s['mode'].split(':')[0]} | {s['episodes']} | {s['parts_at_start']} |"
+            f" {s['delivered']} | **{100 * s['clearance']:.0f} %** | {s['picks']} |"
+            f" {100 * s['success_rate']:.0f} % | {t['perception']} | {t['planning']}"
+            f" | {t['motion_simulated']} |"
         )
-    lines += ["", "Why episodes stopped:", ""] + [f"- {s}" for s in summary["stop_reasons"]]
+    for s in summaries:
+        lines += ["", f"## {s['tool']}, {s['mode']}", "", "Parts left, by reason:", ""]
+        lines += [f"- {n} x {reason}" for reason, n in s["parts_left_by_reason"].items()] or ["- none"]
+        lines += ["", "| seed | pick | class | tool on part | lifted | grip | pose error (mm / deg) |"]
+        lines += ["|---|---|---|---|---|---|---|"]
+        for f in s["failures"]:
+            e = f["pose_error"]
+            err = "unmatched" if e is None else f"{e['translation_mm']} / {e['rotation_deg']}"
+            lines.append(
+                f"| {f['seed']} | {f['pick']} | {f['class_name']} | {f['gripped_target']}"
+                f" | {f['part_lifted']} | {json.dumps(f['grip'])[:90]} | {err} |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -122,16 +144,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--model", type=Path, help="ONNX model for the service started here (default: shipped)"
     )
-    parser.add_argument("--robot-stack-only", action="store_true", help="simulation poses, no perception")
+    parser.add_argument("--tools", default="suction,2f85", help="comma-separated tools (default both)")
+    parser.add_argument(
+        "--robot-stack-only", action="store_true", help="simulation poses only, no perception"
+    )
+    parser.add_argument(
+        "--also-simulated-poses",
+        action="store_true",
+        help="after the service's episodes, the same seeds with the simulation's poses (the ceiling)",
+    )
     parser.add_argument(
         "--stream", action="store_true", help="one gRPC stream per episode: the service tracks the parts"
     )
-    parser.add_argument("--min-picks", type=int, default=30)
-    parser.add_argument("--min-seeds", type=int, default=3)
-    parser.add_argument("--max-seeds", type=int, default=20)
-    parser.add_argument("--picks-per-episode", type=int, default=10)
-    parser.add_argument("--parts", default="8-10", help="parts per bin, N or MIN-MAX")
-    parser.add_argument("--objects", help="comma-separated classes (default: the model's)")
+    parser.add_argument("--min-picks", type=int, default=0)
+    parser.add_argument("--min-seeds", type=int, default=10)
+    parser.add_argument("--max-seeds", type=int, default=10)
+    parser.add_argument("--picks-per-episode", type=int, default=20, help="attempts allowed per episode")
+    parser.add_argument("--parts", default="10", help="parts per bin, N or MIN-MAX")
+    parser.add_argument(
+        "--objects",
+        default="bunny,candlestick,gear,brick,bracket",
+        help="comma-separated classes (default: the five shipped)",
+    )
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "out" / "demo")
     parser.add_argument(
         "--picker",
@@ -144,49 +178,68 @@ def main(argv: list[str] | None = None) -> int:
     from slprnet.demo.episode import DemoConfig, run_episode
     from slprnet.demo.perception import ServicePoses, SimulatedPoses
     from slprnet.demo.pick_types import PickerConfig
+    from slprnet.demo.robot_model import TOOLS
 
     try:
         changes = json.loads(args.picker)
         picker = PickerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in changes.items()})
     except (json.JSONDecodeError, TypeError, AttributeError) as exc:
         parser.error(f"--picker: expected a JSON object of PickerConfig fields ({exc})")
-
+    tools = [t.strip() for t in args.tools.split(",") if t.strip()]
+    if not tools or any(t not in TOOLS for t in tools):
+        parser.error(f"--tools: expected some of {', '.join(TOOLS)}, got {args.tools!r}")
     lo, _, hi = args.parts.partition("-")
     n_parts = (int(lo), int(hi or lo))
-    objects = None if not args.objects else tuple(o.strip() for o in args.objects.split(","))
+    objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
+    summaries: list[dict[str, Any]] = []
 
-    def episodes(poses: Any) -> list[dict[str, Any]]:
+    def episodes(poses: Any, tool: str, label: str) -> None:
         reports: list[dict[str, Any]] = []
+        folder = out / f"{tool}_{label}"
         for seed in range(args.max_seeds):
             if sum(r["picks"] for r in reports) >= args.min_picks and len(reports) >= args.min_seeds:
                 break
             start = time.perf_counter()
-            config = DemoConfig(picks=args.picks_per_episode, seed=seed, objects=objects, n_parts=n_parts)
-            report = run_episode(poses, out / f"seed_{seed:02d}", config, picker_config=picker)
+            config = DemoConfig(
+                picks=args.picks_per_episode, seed=seed, objects=objects, n_parts=n_parts, tool=tool
+            )
+            report = run_episode(poses, folder / f"seed_{seed:02d}", config, picker_config=picker)
             reports.append(report)
             print(
-                f"seed {seed}: {report['successes']}/{report['picks']} picks ok,"
-                f" {time.perf_counter() - start:.0f} s;"
-                f" stopped: {report['stop_reason'][:120]}",
+                f"{tool} {label} seed {seed}: {report['parts_in_tote']}/{report['parts_in_bin_at_start']}"
+                f" delivered, {report['successes']}/{report['picks']} picks ok,"
+                f" {time.perf_counter() - start:.0f} s; stopped: {report['stop_reason'][:100]}",
                 flush=True,
             )
-        return reports
+        # An earlier run into the same folder may have run more episodes than this one: its extra
+        # seed_NN reports would sit beside this run's as if they were part of it.
+        ran = {f"seed_{seed:02d}" for seed in range(len(reports))}
+        for path in sorted(folder.glob("seed_[0-9][0-9]")):
+            if path.name not in ran:
+                shutil.rmtree(path)
+        summaries.append(summarize(reports, poses.mode))
+        (out / "summary.json").write_text(json.dumps(summaries, indent=1) + "\n")
+        (out / "summary.md").write_text(markdown(summaries))
+
+    def simulated() -> None:
+        for tool in tools:
+            episodes(SimulatedPoses(objects), tool, "simulated")
 
     if args.robot_stack_only:
-        if not objects:
-            parser.error("--robot-stack-only needs --objects (there is no model to name the classes)")
-        poses = SimulatedPoses(objects)
-        reports = episodes(poses)
-        mode = poses.mode
+        simulated()
     else:
         from slprnet_client import PoseClient
 
-        if args.server:
-            with PoseClient(args.server, timeout=120) as client:
+        def served(url: str) -> None:
+            with PoseClient(url, timeout=120) as client:
                 poses = ServicePoses(client, stream=args.stream)
-                reports = episodes(poses)
+                for tool in tools:
+                    episodes(poses, tool, "service")
+
+        if args.server:
+            served(args.server)
         else:
             from service.settings import shipped_model_path
             from slprnet.demo.service import local_service
@@ -195,26 +248,11 @@ def main(argv: list[str] | None = None) -> int:
             if not Path(model).is_file():
                 print(f"no trained model at {model}: the perception benchmark waits for it", file=sys.stderr)
                 return 2
-            with (
-                local_service(model, out / "service.log") as service,
-                PoseClient(service.grpc_url if args.stream else service.http_url, timeout=120) as client,
-            ):
-                poses = ServicePoses(client, stream=args.stream)
-                reports = episodes(poses)
-        mode = poses.mode
-    # An earlier run into the same folder may have run more episodes than this one: its extra seed_NN
-    # reports would sit beside this run's as if they were part of it.
-    ran = {f"seed_{seed:02d}" for seed in range(len(reports))}
-    earlier = [p for p in out.glob("seed_[0-9][0-9]") if (p / "report.json").is_file()]
-    stale = sorted(p for p in earlier if p.name not in ran)
-    for path in stale:
-        shutil.rmtree(path)
-    if stale:
-        print(f"removed {[p.name for p in stale]} of an earlier run from {out}", flush=True)
-    summary = summarize(reports, mode)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    (out / "summary.md").write_text(markdown(summary))
-    print(markdown(summary))
+            with local_service(model, out / "service.log") as service:
+                served(service.grpc_url if args.stream else service.http_url)
+        if args.also_simulated_poses:
+            simulated()
+    print(markdown(summaries))
     return 0
 
 

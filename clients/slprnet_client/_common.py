@@ -187,13 +187,35 @@ def encode_depth(depth: Any) -> tuple[bytes, str, tuple[int, int]]:
     return buf.getvalue(), "npy", (int(array.shape[0]), int(array.shape[1]))
 
 
-def check_depth_scale(depth_scale: Any) -> float:
-    scale = float(depth_scale)
-    if not (math.isfinite(scale) and scale > 0):
-        raise ValueError(
-            f"depth_scale must be a positive number of metres per depth unit, got {depth_scale!r}"
-        )
-    return scale
+@dataclasses.dataclass(frozen=True)
+class DepthFormat:
+    """How the service reads a depth image's values: ``z = offset + scale * value`` metres; the
+    ``invalid`` values (none given: 0) mean no measurement. ``scale`` None: not given (yet)."""
+
+    scale: float | None
+    offset: float = 0.0
+    invalid: tuple[float, ...] = ()
+
+    def checked(self) -> DepthFormat:
+        """This format, its numbers checked.
+
+        Raises:
+            ValueError: no scale, a scale that is not positive, a non-finite offset or invalid value.
+        """
+        if self.scale is None:
+            raise ValueError("depth_scale (metres per depth unit, e.g. 0.001 for millimetres) is required")
+        scale = float(self.scale)
+        if not (math.isfinite(scale) and scale > 0):
+            raise ValueError(
+                f"depth_scale must be a positive number of metres per depth unit, got {self.scale!r}"
+            )
+        offset = float(self.offset)
+        if not math.isfinite(offset):
+            raise ValueError(f"depth_offset must be a finite number of metres, got {self.offset!r}")
+        invalid = tuple(float(v) for v in self.invalid)
+        if not all(math.isfinite(v) for v in invalid):
+            raise ValueError(f"depth_invalid values must be finite numbers, got {list(self.invalid)}")
+        return DepthFormat(scale, offset, invalid)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -335,14 +357,14 @@ class ClientConfig:
 @dataclasses.dataclass(frozen=True)
 class Prepared:
     """An encoded request, transport-neutral: a cloud (``data``, ``n`` points) or a depth image (``data``
-    in ``encoding``, ``intrinsics``, ``depth_scale``)."""
+    in ``encoding``, ``intrinsics``, ``depth``)."""
 
     options: EstimateOptions
     data: bytes
     n: int = 0
     encoding: str | None = None  # a depth image's: "npy" or "png"; None: a cloud
     intrinsics: Intrinsics | None = None
-    depth_scale: float = 0.0
+    depth: DepthFormat | None = None
 
 
 def prepare_cloud(points: Any, options: EstimateOptions) -> Prepared:
@@ -350,18 +372,15 @@ def prepare_cloud(points: Any, options: EstimateOptions) -> Prepared:
     return Prepared(options, data, n=n)
 
 
-def prepare_depth(depth: Any, intrinsics: Any, depth_scale: Any, options: EstimateOptions) -> Prepared:
+def prepare_depth(depth: Any, intrinsics: Any, fmt: DepthFormat, options: EstimateOptions) -> Prepared:
     data, encoding, shape = encode_depth(depth)
-    if depth_scale is None:
-        raise ValueError("depth_scale (metres per depth unit, e.g. 0.001 for millimetres) is required")
+    checked = fmt.checked()
     k = Intrinsics.coerce(intrinsics, shape)
-    return Prepared(
-        options, data, encoding=encoding, intrinsics=k, depth_scale=check_depth_scale(depth_scale)
-    )
+    return Prepared(options, data, encoding=encoding, intrinsics=k, depth=checked)
 
 
 def prepare_frame(
-    frame: Any, index: int, intrinsics: Any, depth_scale: Any, options: EstimateOptions
+    frame: Any, index: int, intrinsics: Any, fmt: DepthFormat, options: EstimateOptions
 ) -> Prepared:
     """One stream frame: a :class:`Frame`, a ``(frame_id, data)`` pair, or bare data.
 
@@ -378,17 +397,19 @@ def prepare_frame(
             options = dataclasses.replace(options, frame_id=frame.frame_id or options.frame_id)
             if frame.points is not None:
                 return prepare_cloud(frame.points, options)
+            own = DepthFormat(
+                frame.depth_scale if frame.depth_scale is not None else fmt.scale,
+                frame.depth_offset if frame.depth_offset is not None else fmt.offset,
+                tuple(frame.depth_invalid) if frame.depth_invalid is not None else fmt.invalid,
+            )
             return prepare_depth(
-                frame.depth,
-                frame.intrinsics if frame.intrinsics is not None else intrinsics,
-                frame.depth_scale if frame.depth_scale is not None else depth_scale,
-                options,
+                frame.depth, frame.intrinsics if frame.intrinsics is not None else intrinsics, own, options
             )
         if isinstance(frame, (bytes, bytearray, memoryview)):
-            return prepare_depth(frame, intrinsics, depth_scale, options)
+            return prepare_depth(frame, intrinsics, fmt, options)
         array = np.asarray(frame)
         if array.ndim == 2 and array.shape[1] == 3 and array.dtype != np.uint16:
             return prepare_cloud(array, options)
-        return prepare_depth(array, intrinsics, depth_scale, options)
+        return prepare_depth(array, intrinsics, fmt, options)
     except ValueError as exc:
         raise ValueError(f"stream frame {index}: {exc}") from None

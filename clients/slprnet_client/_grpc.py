@@ -98,13 +98,15 @@ def request(p: Prepared) -> Any:
         msg.cloud.CopyFrom(pb.PointCloud(data=p.data, point_count=p.n))
     else:
         k = p.intrinsics
-        assert k is not None
+        assert k is not None and p.depth is not None
         msg.depth.CopyFrom(
             pb.DepthImage(
                 data=p.data,
                 encoding=DEPTH_ENCODINGS[p.encoding],
                 intrinsics=pb.Intrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height),
-                depth_scale=p.depth_scale,
+                depth_scale=p.depth.scale,
+                depth_offset=p.depth.offset,
+                depth_invalid=list(p.depth.invalid),
             )
         )
     return msg

@@ -116,11 +116,15 @@ def _request(p: Prepared, timeout: float) -> dict[str, Any]:
     if p.encoding is None:
         url, content_type = "/v1/poses", "application/octet-stream"
     else:
-        k = p.intrinsics
-        assert k is not None
+        k, d = p.intrinsics, p.depth
+        assert k is not None and d is not None
         url, content_type = "/v1/poses/depth", DEPTH_TYPES[p.encoding]
         params.update({"fx": repr(k.fx), "fy": repr(k.fy), "cx": repr(k.cx), "cy": repr(k.cy)})
-        params.update({"width": str(k.width), "height": str(k.height), "depth_scale": repr(p.depth_scale)})
+        params.update({"width": str(k.width), "height": str(k.height), "depth_scale": repr(d.scale)})
+        if d.offset:
+            params["depth_offset"] = repr(d.offset)
+        if d.invalid:
+            params["depth_invalid"] = ",".join(repr(v) for v in d.invalid)
     return {
         "method": "POST",
         "url": url,

@@ -30,11 +30,21 @@ import threading
 import time
 import uuid
 import weakref
-from collections.abc import AsyncIterable, AsyncIterator, Callable, Coroutine, Iterable, Iterator, Mapping
+from collections.abc import (
+    AsyncIterable,
+    AsyncIterator,
+    Callable,
+    Coroutine,
+    Iterable,
+    Iterator,
+    Mapping,
+    Sequence,
+)
 from typing import Any, Concatenate, ParamSpec, TypeVar
 
 from slprnet_client._common import (
     ClientConfig,
+    DepthFormat,
     Prepared,
     prepare_cloud,
     prepare_depth,
@@ -150,17 +160,23 @@ class AsyncPoseClient(_ClientBase):
         depth_scale: float,
         options: EstimateOptions | None = None,
         *,
+        depth_offset: float = 0.0,
+        depth_invalid: Sequence[float] = (),
         timeout: float | None = None,
         **option_values: Any,
     ) -> PoseResult:
         """Poses of the instances in a depth image.
 
         Args:
-            depth: ``(H, W)`` uint16 or float depth in depth units; 0 = no measurement. Or the bytes of
-                a 16-bit single-channel PNG file, sent as they are.
+            depth: ``(H, W)`` uint16 or float depth in depth units; 0 = no measurement (unless
+                ``depth_invalid`` says otherwise). Or the bytes of a 16-bit single-channel PNG file, sent
+                as they are.
             intrinsics: ``fx, fy, cx, cy`` in pixels (``width``, ``height`` optional, checked against
                 the image) as a mapping, or an object with those attributes.
             depth_scale: metres per depth unit (0.001 for millimetres; 1.0 for a float image in metres).
+            depth_offset: metres added to every value: ``z = depth_offset + depth_scale * value`` (a
+                range encoding's near clip).
+            depth_invalid: raw values that mean no measurement, e.g. ``(65535,)`` (none given: 0).
             Other arguments: as :meth:`estimate`.
 
         Raises:
@@ -168,7 +184,8 @@ class AsyncPoseClient(_ClientBase):
             PoseServiceError: the server refused the request or could not be reached.
         """
         opts = resolve(options, option_values, stream=False, method="estimate_depth")
-        return await self._t.estimate(prepare_depth(depth, intrinsics, depth_scale, opts), timeout)
+        encoding = DepthFormat(depth_scale, depth_offset, tuple(depth_invalid))
+        return await self._t.estimate(prepare_depth(depth, intrinsics, encoding, opts), timeout)
 
     async def model_info(self, timeout: float | None = None) -> ModelInfo:
         """The served model: classes, symmetries, diameters, N, K, version."""
@@ -203,20 +220,23 @@ class AsyncPoseClient(_ClientBase):
         *,
         intrinsics: Mapping[str, float] | Any = None,
         depth_scale: float | None = None,
+        depth_offset: float = 0.0,
+        depth_invalid: Sequence[float] = (),
         **option_values: Any,
     ) -> AsyncIterator[StreamResult]:
         """See :meth:`PoseClient.stream`."""
         opts = resolve(options, option_values, stream=True, method="stream")
+        encoding = DepthFormat(depth_scale, depth_offset, tuple(depth_invalid))
 
         async def prepared() -> AsyncIterator[Prepared]:
             index = 0
             if isinstance(frames, AsyncIterable):
                 async for f in frames:
-                    yield prepare_frame(f, index, intrinsics, depth_scale, opts)
+                    yield prepare_frame(f, index, intrinsics, encoding, opts)
                     index += 1
             else:
                 for f in frames:
-                    yield prepare_frame(f, index, intrinsics, depth_scale, opts)
+                    yield prepare_frame(f, index, intrinsics, encoding, opts)
                     index += 1
 
         if self.transport == "http":
@@ -380,6 +400,8 @@ class PoseClient(_ClientBase):
         *,
         intrinsics: Mapping[str, float] | Any = None,
         depth_scale: float | None = None,
+        depth_offset: float = 0.0,
+        depth_invalid: Sequence[float] = (),
         **option_values: Any,
     ) -> Iterator[StreamResult]:
         """Send frames and yield one :class:`StreamResult` per answered frame, as results arrive.
@@ -397,7 +419,8 @@ class PoseClient(_ClientBase):
                 frame from the poses of the stream's last answer for the same ``frame_id``, so parts that
                 stayed put are refined instead of searched. Over HTTP the frames of one stream share a
                 ``track_id`` of their own. A stream takes no ``track_id``.
-            intrinsics, depth_scale: for depth frames that do not carry their own.
+            intrinsics, depth_scale, depth_offset, depth_invalid: for depth frames that do not carry their
+                own (as :meth:`estimate_depth`).
             option_values: options as keyword arguments, over those of ``options``.
 
         Raises:
@@ -405,7 +428,13 @@ class PoseClient(_ClientBase):
             PoseServiceError: the stream itself failed (e.g. the server went away).
         """
         items: Any = self._core.stream(
-            _pulled(frames), options, intrinsics=intrinsics, depth_scale=depth_scale, **option_values
+            _pulled(frames),
+            options,
+            intrinsics=intrinsics,
+            depth_scale=depth_scale,
+            depth_offset=depth_offset,
+            depth_invalid=depth_invalid,
+            **option_values,
         )
         end = object()
         try:

@@ -393,6 +393,8 @@ class Frame:
         intrinsics: ``fx, fy, cx, cy`` (and optionally ``width, height``) for a depth image; defaults
             to those given to ``stream``.
         depth_scale: metres per depth unit; defaults to the one given to ``stream``.
+        depth_offset, depth_invalid: the rest of the depth encoding (``estimate_depth``); default to
+            those given to ``stream``.
         frame_id: echoed in the result (e.g. a ROS ``header.frame_id`` or a frame counter).
     """
 
@@ -401,6 +403,8 @@ class Frame:
     intrinsics: Mapping[str, float] | None = None
     depth_scale: float | None = None
     frame_id: str = ""
+    depth_offset: float | None = None
+    depth_invalid: Sequence[float] | None = None
 
 
 @dataclasses.dataclass(frozen=True)

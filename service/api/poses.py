@@ -29,7 +29,7 @@ from service.api.deps import (
 from service.api.errors import problem_responses, request_id_of
 from service.api.schemas import PointsBody, PoseResponse
 from service.core import decoding
-from service.core.engine import InferenceEngine, Intrinsics
+from service.core.engine import InferenceEngine, Intrinsics, depth_encoding
 from service.core.errors import BadRequest, InvalidInput, ServiceError, UnsupportedMediaType
 from service.settings import Settings
 from slprnet.pipeline.estimator import EstimateOptions
@@ -75,6 +75,14 @@ _INTRINSIC_FIELDS = {
     "cx": {"type": "number", "description": "principal point x, pixels"},
     "cy": {"type": "number", "description": "principal point y, pixels"},
     "depth_scale": {"type": "number", "description": "metres per depth unit (0.001 for millimetres)"},
+    "depth_offset": {
+        "type": "number",
+        "description": "metres added to every value: z = depth_offset + depth_scale * value (default 0)",
+    },
+    "depth_invalid": {
+        "type": "string",
+        "description": "comma-separated raw values meaning no measurement, e.g. 0,65535 (default 0)",
+    },
     "width": {"type": "integer", "description": "image width, pixels (checked against the image)"},
     "height": {"type": "integer", "description": "image height, pixels (checked against the image)"},
 }
@@ -82,8 +90,9 @@ _INTRINSIC_FIELDS = {
 DEPTH_BODY: dict[str, Any] = {
     "requestBody": {
         "required": True,
-        "description": "A depth image (0 = no measurement) in depth units; intrinsics and depth_scale as "
-        "query parameters, or as form fields of a multipart upload.",
+        "description": "A depth image in depth units (z = depth_offset + depth_scale * value; the "
+        "depth_invalid values, 0 by default, = no measurement); intrinsics and the encoding as query "
+        "parameters, or as form fields of a multipart upload.",
         "content": {
             "image/png": {**_BINARY, "description": "single-channel 16-bit PNG"},
             "application/x-npy": {**_BINARY, "description": "NumPy .npy of shape (H, W), uint16 or float"},
@@ -218,6 +227,16 @@ def _required(name: str, query: float | None, fields: dict[str, str]) -> float:
     return value
 
 
+def _invalid_values(text: str | None) -> list[float]:
+    """``depth_invalid``'s comma-separated numbers (none given: the default)."""
+    if text is None or not text.strip():
+        return []
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise InvalidInput(f"depth_invalid={text!r} is not a comma-separated list of numbers") from None
+
+
 def _pixels(name: str, query: int | None, fields: dict[str, str]) -> int:
     """An optional image size (0 = not stated)."""
     value = _field(name, None if query is None else float(query), fields)
@@ -248,6 +267,18 @@ async def estimate_poses_depth(
     cy: Annotated[float | None, Query(description="principal point y, pixels")] = None,
     depth_scale: Annotated[
         float | None, Query(description="metres per depth unit, e.g. 0.001 for millimetres")
+    ] = None,
+    depth_offset: Annotated[
+        float | None,
+        Query(description="metres added to every value: z = depth_offset + depth_scale * value (default 0)"),
+    ] = None,
+    depth_invalid: Annotated[
+        str | None,
+        Query(
+            description="comma-separated raw values that mean no measurement, e.g. 0,65535 (default 0; "
+            "NaN always means none)",
+            pattern=r"^\s*-?[0-9.eE+-]+(\s*,\s*-?[0-9.eE+-]+)*\s*$",
+        ),
     ] = None,
     width: Annotated[int | None, Query(description="image width, pixels (checked against the image)")] = None,
     height: Annotated[
@@ -285,11 +316,15 @@ async def estimate_poses_depth(
         width=_pixels("width", width, fields),
         height=_pixels("height", height, fields),
     )
-    scale = _required("depth_scale", depth_scale, fields)
+    encoding = depth_encoding(
+        _required("depth_scale", depth_scale, fields),
+        _field("depth_offset", depth_offset, fields) or 0.0,
+        _invalid_values(depth_invalid if depth_invalid is not None else fields.get("depth_invalid")),
+    )
     start = time.perf_counter()
     depth = await run_in_threadpool(decoding.decode_depth, data, fmt, settings.max_points, k.width, k.height)
     decode_ms = (time.perf_counter() - start) * 1000.0
     result = await engine.estimate_depth_async(
-        depth, k, scale, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout
+        depth, k, encoding, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout
     )
     return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")

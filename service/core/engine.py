@@ -28,7 +28,7 @@ import dataclasses
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +44,7 @@ from service.core.model import build_estimator, warm_up_estimator
 from service.core.model import warmup_cloud as warmup_cloud
 from service.core.tracks import TrackStore, check_track_id
 from service.settings import Settings
-from slprnet.geometry.camera import CameraIntrinsics
+from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.estimator import (
     EstimateOptions,
@@ -87,6 +87,19 @@ class Intrinsics:
             ValueError: a bad depth image or intrinsics.
         """
         return CameraIntrinsics.for_image(depth, self.fx, self.fy, self.cx, self.cy)
+
+
+def depth_encoding(scale: float, offset: float = 0.0, invalid: Sequence[float] = ()) -> DepthEncoding:
+    """The encoding a depth request states: ``z = offset + scale * value``, ``invalid`` raw values (none
+    stated: 0) meaning no measurement.
+
+    Raises:
+        InvalidInput: a scale that is not positive, a non-finite offset or invalid value.
+    """
+    try:
+        return DepthEncoding(float(scale), float(offset), tuple(float(v) for v in invalid) or (0.0,))
+    except ValueError as exc:
+        raise InvalidInput(str(exc)) from None
 
 
 class InferenceEngine:
@@ -286,15 +299,15 @@ class InferenceEngine:
         self,
         depth: np.ndarray,
         intrinsics: Intrinsics,
-        depth_scale: float,
+        encoding: DepthEncoding | float,
         options: EstimateOptions,
         deadline: Deadline,
     ) -> EstimateResult:
         try:
             camera = intrinsics.camera(depth)
             if self.processes is not None:
-                return self.processes.estimate_depth(depth, camera, depth_scale, options, deadline)
-            return self.estimator.estimate_depth(depth, camera, depth_scale, options, deadline=deadline)
+                return self.processes.estimate_depth(depth, camera, encoding, options, deadline)
+            return self.estimator.estimate_depth(depth, camera, encoding, options, deadline=deadline)
         except DeadlineExceeded as exc:
             raise TimedOut(str(exc)) from None
         except ValueError as exc:
@@ -345,14 +358,14 @@ class InferenceEngine:
         self,
         depth: np.ndarray,
         intrinsics: Intrinsics,
-        depth_scale: float,
+        encoding: DepthEncoding | float,
         options: EstimateOptions,
         deadline: Deadline | None = None,
     ) -> concurrent.futures.Future[EstimateResult]:
         """Admit an estimate on a depth image (H, W) and return its future (see :meth:`submit_cloud`)."""
         self._check_depth_size(depth)
         return self.submit(
-            self._depth_now, depth, intrinsics, depth_scale, options, deadline or self.admission.deadline()
+            self._depth_now, depth, intrinsics, encoding, options, deadline or self.admission.deadline()
         )
 
     def _begin_track(
@@ -403,17 +416,17 @@ class InferenceEngine:
         self,
         depth: np.ndarray,
         intrinsics: Intrinsics,
-        depth_scale: float,
+        encoding: DepthEncoding | float,
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
         track_id: str | None = None,
         timeout_s: float | None = None,
     ) -> EstimateResult:
-        """Instances in a depth image (H, W) in ``depth_scale`` metres per unit, blocking; ``track_id`` as
-        and ``timeout_s`` as for :meth:`estimate_cloud`."""
+        """Instances in a depth image (H, W) read by ``encoding`` (a ``DepthEncoding`` or metres per unit),
+        blocking; ``track_id`` and ``timeout_s`` as for :meth:`estimate_cloud`."""
         deadline = self.admission.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
-        future = self.submit_depth(depth, intrinsics, depth_scale, opts, deadline)
+        future = self.submit_depth(depth, intrinsics, encoding, opts, deadline)
         return self._end_track(
             track_id, ticket, self._finish(self.admission.wait(future, deadline), decode_ms)
         )
@@ -437,7 +450,7 @@ class InferenceEngine:
         self,
         depth: np.ndarray,
         intrinsics: Intrinsics,
-        depth_scale: float,
+        encoding: DepthEncoding | float,
         options: EstimateOptions | None = None,
         decode_ms: float = 0.0,
         track_id: str | None = None,
@@ -446,7 +459,7 @@ class InferenceEngine:
         """:meth:`estimate_depth` for asyncio callers."""
         deadline = self.admission.deadline(timeout_s)
         opts, ticket = self._begin_track(options or EstimateOptions(), track_id)
-        future = self.submit_depth(depth, intrinsics, depth_scale, opts, deadline)
+        future = self.submit_depth(depth, intrinsics, encoding, opts, deadline)
         result = await self.admission.wait_async(future, deadline)
         return self._end_track(track_id, ticket, self._finish(result, decode_ms))
 

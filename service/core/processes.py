@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import numpy as np
 
-    from slprnet.geometry.camera import CameraIntrinsics
+    from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding
     from slprnet.pipeline.deadline import Deadline
     from slprnet.pipeline.estimator import EstimateOptions, EstimateResult, PoseEstimator
 
@@ -167,11 +167,11 @@ def _estimate_cloud(
 def _estimate_depth(
     depth: np.ndarray,
     intrinsics: CameraIntrinsics,
-    depth_scale: float,
+    encoding: DepthEncoding | float,
     options: EstimateOptions,
     deadline: Deadline | None,
 ) -> EstimateResult:
-    return _estimator().estimate_depth(depth, intrinsics, depth_scale, options, deadline=deadline)
+    return _estimator().estimate_depth(depth, intrinsics, encoding, options, deadline=deadline)
 
 
 class EstimatorProcesses:
@@ -268,12 +268,12 @@ class EstimatorProcesses:
         self,
         depth: np.ndarray,
         intrinsics: CameraIntrinsics,
-        depth_scale: float,
+        encoding: DepthEncoding | float,
         options: EstimateOptions,
         deadline: Deadline | None = None,
     ) -> EstimateResult:
         """``PoseEstimator.estimate_depth`` in the next free worker."""
-        return self._call(_estimate_depth, depth, intrinsics, depth_scale, options, deadline)
+        return self._call(_estimate_depth, depth, intrinsics, encoding, options, deadline)
 
     def close(self) -> None:
         """Stop the workers once the estimates they run have finished (at once, when one has died).

@@ -35,7 +35,7 @@ from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
 from service.core import decoding
-from service.core.engine import InferenceEngine, Intrinsics
+from service.core.engine import InferenceEngine, Intrinsics, depth_encoding
 from service.core.errors import InvalidInput, NotReady, ServiceError, Unavailable
 from service.core.tls import TlsFiles
 from service.core.tracks import TrackStore
@@ -152,10 +152,11 @@ class PoseEstimationServicer(pb_grpc.PoseEstimationServicer):
             intrinsics = Intrinsics(k.fx, k.fy, k.cx, k.cy, k.width, k.height)
             if on_submit is not None:
                 on_submit()
+            encoding = depth_encoding(depth.depth_scale, depth.depth_offset, list(depth.depth_invalid))
             result = await engine.estimate_depth_async(
                 image,
                 intrinsics,
-                depth.depth_scale,
+                encoding,
                 options,
                 decode_ms=decode_ms,
                 track_id=track_id,

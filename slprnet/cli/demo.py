@@ -67,6 +67,13 @@ def register(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="lowest detection score picked (default 0.6, slprnet.demo.episode.DemoConfig.min_score)",
     )
+    parser.add_argument(
+        "--tool",
+        choices=("suction", "2f85"),
+        default=None,
+        help="the robot's tool: a 16 mm bellows suction cup or the Robotiq 2F-85"
+        " (default: slprnet.demo.episode.DemoConfig.tool)",
+    )
     parser.add_argument("--gui", action="store_true", help="show pybullet's GUI (needs a display)")
     parser.add_argument("--no-pictures", action="store_true", help="skip the episode strip and GIF")
     parser.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
@@ -102,6 +109,7 @@ def _run(args: argparse.Namespace, url: str) -> dict[str, Any]:
             objects=objects,
             n_parts=args.parts,
             **({} if args.min_score is None else {"min_score": args.min_score}),
+            **({} if args.tool is None else {"tool": args.tool}),
             snapshots=not args.no_pictures,
             gui=args.gui,
         )
@@ -159,10 +167,13 @@ def _demo(args: argparse.Namespace) -> int:
         print()
     else:
         print(
-            f"{report['successes']}/{report['picks']} picks succeeded"
-            f" ({100 * report['success_rate']:.0f} %); "
-            f"stopped: {report['stop_reason']}"
+            f"{report['parts_in_tote']}/{report['parts_in_bin_at_start']} parts delivered"
+            f" ({100 * report['clearance']:.0f} % cleared) with the {report['tool']} tool;"
+            f" {report['successes']}/{report['picks']} picks succeeded"
+            f" ({100 * report['success_rate']:.0f} %); stopped: {report['stop_reason']}"
         )
+        for part in report["parts_left"]:
+            print(f"  left: {part['class_name']} (body {part['body']}): {part['reason']}")
         print(
             f"report: {Path(args.out) / 'report.json'}; pictures: {Path(args.out) / 'camera_view.png'}, "
             f"{Path(args.out) / 'episode_strip.png'}, {Path(args.out) / 'episode.gif'}"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Any, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -30,6 +31,7 @@ from slprnet.geometry.symmetry import Symmetry
 __all__ = [
     "FingerGeometry",
     "GraspCandidate",
+    "ToolPose",
     "finger_clearance",
     "grasp_candidates",
     "symmetry_rotations",
@@ -78,20 +80,16 @@ class FingerGeometry:
 
 
 @dataclasses.dataclass(frozen=True)
-class GraspCandidate:
-    """A grasp of one part.
+class ToolPose:
+    """Where a tool takes a part: the pose its ``tcp`` must reach, for any tool.
 
     Attributes:
         T_world_tcp: ``(4, 4)`` pose the tcp must reach.
-        width_m: the part's width between the pads.
-        depth_m: the part's extent along the approach.
-        hint: index of the catalog hint it came from.
+        hint: index of the catalog hint (fingers) or of the mesh's site (suction) it came from.
         top_down: cosine of the angle between the approach and straight down (1 = vertical).
     """
 
     T_world_tcp: FloatArray
-    width_m: float
-    depth_m: float
     hint: int
     top_down: float
 
@@ -99,17 +97,33 @@ class GraspCandidate:
     def approach(self) -> FloatArray:
         return self.T_world_tcp[:3, 2]
 
-    def shifted(self, back_m: float) -> GraspCandidate:
+    def shifted(self, back_m: float) -> Self:
         """The same grasp with the tcp ``back_m`` metres back along the approach (a shallower grasp)."""
-        T = self.T_world_tcp.copy()
-        T[:3, 3] -= back_m * T[:3, 2]
-        return dataclasses.replace(self, T_world_tcp=T)
+        return dataclasses.replace(self, T_world_tcp=self.retreat(back_m))
 
     def retreat(self, distance_m: float) -> FloatArray:
         """``(4, 4)`` pose ``distance_m`` back along the approach (the pre-grasp)."""
         T = self.T_world_tcp.copy()
         T[:3, 3] -= distance_m * T[:3, 2]
         return T
+
+    def describe(self) -> dict[str, Any]:
+        """The grasp for a report."""
+        tilt = float(np.degrees(np.arccos(np.clip(self.top_down, -1.0, 1.0))))
+        return {"hint": self.hint, "tilt_deg": round(tilt, 1)}
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspCandidate(ToolPose):
+    """A parallel-jaw grasp of one part: ``width_m`` between the pads, ``depth_m`` along the approach."""
+
+    width_m: float = 0.0
+    depth_m: float = 0.0
+
+    def describe(self) -> dict[str, Any]:
+        out = super().describe()
+        out["width_mm"] = round(self.width_m * 1000.0, 1)
+        return out
 
 
 def symmetry_rotations(symmetry: Symmetry, n_revolution: int = 12) -> FloatArray:
@@ -191,7 +205,7 @@ def grasp_candidates(
                     Tg = np.eye(4)
                     Tg[:3, :3] = R @ flip
                     Tg[:3, 3] = centre - back * R[:, 2]
-                    out.append(GraspCandidate(Tg, width, depth, index, top))
+                    out.append(GraspCandidate(Tg, index, top, width_m=width, depth_m=depth))
     out.sort(key=lambda gc: -gc.top_down)
     return _dedupe(out)
 
@@ -216,11 +230,14 @@ def _swings(R: FloatArray, down: FloatArray, max_swing_rad: float) -> list[Float
     return [axis_angle_to_matrix(angle * c) @ R if angle else R for angle in sorted(angles, key=abs)]
 
 
-def _dedupe(candidates: list[GraspCandidate], tol: float = 1e-6) -> list[GraspCandidate]:
+def _dedupe(candidates: list[GraspCandidate], decimals: int = 6) -> list[GraspCandidate]:
     """Drop exact duplicates (group elements that map a hint onto another hint)."""
+    seen: set[bytes] = set()
     kept: list[GraspCandidate] = []
     for gc in candidates:
-        if not any(np.abs(gc.T_world_tcp - k.T_world_tcp).max() < tol for k in kept):
+        key = (np.round(gc.T_world_tcp, decimals) + 0.0).tobytes()
+        if key not in seen:
+            seen.add(key)
             kept.append(gc)
     return kept
 

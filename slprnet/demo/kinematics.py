@@ -18,6 +18,7 @@ from slprnet.demo.robot_model import (
     ARM_JOINTS,
     ARM_LOWER,
     ARM_UPPER,
+    CUP_LINK,
     DRIVE_JOINT,
     FINGER_OPEN,
     GRIPPER_PREFIX,
@@ -52,10 +53,14 @@ class Kinematics:
         joints = joint_indices(p, self.body, self.cid)
         links = link_indices(p, self.body, self.cid)
         self.arm = [joints[name] for name in ARM_JOINTS]
-        self.drive = joints[DRIVE_JOINT]
-        self.mimic = [(joints[name], m) for name, m in MIMIC_JOINTS]
+        # The suction tool has no moving joint: no drive, no linkage, no pads.
+        self.drive: int | None = joints.get(DRIVE_JOINT)
+        self.mimic = [(joints[name], m) for name, m in MIMIC_JOINTS if name in joints]
         self.tcp = links[TCP_LINK]
         self.gripper_links = [i for name, i in links.items() if name.startswith(GRIPPER_PREFIX)] + [self.tcp]
+        # Links that give way to parts (the suction cup's bellows): checked against the cell only, as in
+        # the physics client; the observed cloud's clearance test covers them near parts.
+        self.soft_links = {links[CUP_LINK]} if CUP_LINK in links else set()
         self.n_joints = p.getNumJoints(self.body, physicsClientId=self.cid)
         self.static: list[int] = []
         self.obstacles: list[int] = []
@@ -137,6 +142,20 @@ class Kinematics:
         self.obstacles.append(body)
         return body
 
+    def add_shape_file(self, path: str, T_world: npt.ArrayLike) -> int:
+        """An obstacle whose shape is a mesh file (a compound of convex pieces) at ``T_world`` (4, 4)."""
+        p, cid = self.p, self.cid
+        shape = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), physicsClientId=cid)
+        pos, quat = matrix_to_pose(T_world)
+        body = int(p.createMultiBody(0.0, shape, -1, pos, quat, physicsClientId=cid))
+        self.obstacles.append(body)
+        return body
+
+    def remove_obstacle(self, body: int) -> None:
+        if body in self.obstacles:
+            self.obstacles.remove(body)
+            self.p.removeBody(body, physicsClientId=self.cid)
+
     def clear_obstacles(self) -> None:
         for body in self.obstacles:
             self.p.removeBody(body, physicsClientId=self.cid)
@@ -148,7 +167,8 @@ class Kinematics:
         p, cid = self.p, self.cid
         for j, v in zip(self.arm, np.asarray(q, dtype=np.float64), strict=True):
             p.resetJointState(self.body, j, float(v), physicsClientId=cid)
-        p.resetJointState(self.body, self.drive, finger, physicsClientId=cid)
+        if self.drive is not None:
+            p.resetJointState(self.body, self.drive, finger, physicsClientId=cid)
         for j, m in self.mimic:
             p.resetJointState(self.body, j, m * finger, physicsClientId=cid)
 
@@ -271,8 +291,9 @@ class Kinematics:
             if body in ignore:
                 continue
             allowed = self._touching.get(body, ())
+            soft = self.soft_links if body in self.obstacles else set()
             for c in p.getClosestPoints(self.body, body, margin_m, physicsClientId=cid):
-                if c[3] not in allowed:
+                if c[3] not in allowed and c[3] not in soft:
                     return True
             check_held = held is not None and (held_vs_obstacles or body in self.static)
             # The held part rests against its neighbours and the walls where it was picked: contacts

@@ -1,4 +1,4 @@
-"""Planning one pick, completely, before the robot moves: target, grasp, and every motion.
+"""Planning one pick, completely, before the robot moves: target, grasp, and every motion, for any tool.
 
 Conventions: metres, radians, seconds; world frame of the bin; poses ``T_world_frame`` (4, 4). The planner
 only knows what it is told about the parts (:class:`~slprnet.demo.pick_types.ObservedPart`: class and
@@ -6,29 +6,27 @@ pose, from the pose service in the demo) and the depth cloud; the simulation tru
 to score the outcome, never here.
 
 1. targets by height in the pile (the top first), then score;
-2. grasps from the catalog hints, expanded over the part's symmetry, most top-down first; each must
-   keep the open fingers' sweep free of observed points (other than the target's own), reach by IK
-   with the gripper clear of the cell and the other parts, and allow a straight approach from 10 cm
-   back and a straight lift out of the bin with the part in hand;
+2. per target, the tool's grasps (:class:`~slprnet.demo.finger_planning.FingerPlanner`: catalog hints for
+   the 2F-85; :class:`~slprnet.demo.suction_planning.SuctionPlanner`: sealing sites of the mesh), each
+   checked against the observed cloud (other than the target's own points), by IK with the tool clear of
+   the cell and the other parts, a straight approach from the pre-grasp and a straight lift out of the
+   bin with the part in hand;
 3. joint-space paths (OMPL RRTConnect) from the current configuration to the pre-grasp and from the
    lift to the release pose above the tote, the held part checked with the tool.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.demo.grasping import FingerGeometry, GraspCandidate, finger_clearance, grasp_candidates
-from slprnet.demo.gripper import FingerOpenings, pads_hold
+from slprnet.demo.grasping import ToolPose
 from slprnet.demo.pick_types import REST_Q, ObservedPart, PickerConfig, PickPlan
 from slprnet.demo.planning import plan_joint_path, straight_line_path
-from slprnet.demo.robot_model import GRIPPER_MAX_OPENING_M
 from slprnet.demo.world import BinPickingCell
 from slprnet.geometry.transforms import invert_transform
 
@@ -38,7 +36,7 @@ FloatArray = npt.NDArray[np.float64]
 
 
 class PickPlanner:
-    """Plans picks in a :class:`BinPickingCell` with its kinematics client.
+    """What every tool's planner shares: targets, the cloud's masks, the motions of a pick.
 
     Args:
         cell: the work cell.
@@ -46,7 +44,6 @@ class PickPlanner:
         config: picking parameters.
         seed: seed of the planner.
         rng: source of the IK restarts (shared with the caller, whose own IK queries draw from it too).
-        geometry: the fingers' dimensions.
     """
 
     def __init__(
@@ -56,7 +53,6 @@ class PickPlanner:
         config: PickerConfig,
         seed: int,
         rng: np.random.Generator,
-        geometry: FingerGeometry,
     ) -> None:
         self.cell = cell
         self.kin = cell.kin
@@ -65,12 +61,34 @@ class PickPlanner:
         self.config = config
         self.seed = seed
         self.rng = rng
-        self.geometry = geometry
         self._samples: dict[str, FloatArray] = {}
         self._hulls = {o.name: o.hull_vertices for o in cell.objects}
-        self.openings = FingerOpenings(self.kin, geometry)
         # Parts released so far: successive releases spread over the tote (the executor counts them).
         self.place_count = 0
+        # Where the tool's own sensor (no vacuum, fingers closed on nothing) said a grasp failed: the
+        # same grasp of an unmoved part would fail again, so the next plans skip it.
+        self.failed_at: list[FloatArray] = []
+        # Where the parts of those failures lay: a part whose grasps failed twice is left to the end
+        # (its pose is off by more than its grasps tolerate, or it is stuck).
+        self.failed_parts: list[FloatArray] = []
+        self._prepare()
+
+    def _prepare(self) -> None:
+        """The tool's own set-up (a subclass's)."""
+
+    def note_failure(self, plan: PickPlan) -> None:
+        """Remember a grasp the tool's sensor says failed, and its part."""
+        self.failed_at.append(plan.grasp.T_world_tcp[:3, 3].copy())
+        self.failed_parts.append(plan.target.T_world_object[:3, 3].copy())
+
+    def failures_on(self, part: ObservedPart, radius_m: float = 0.015) -> int:
+        """How many failed grasps were on a part lying where ``part`` lies."""
+        centre = part.T_world_object[:3, 3]
+        return sum(float(np.linalg.norm(centre - p)) < radius_m for p in self.failed_parts)
+
+    def failed_before(self, T_world_tcp: FloatArray, radius_m: float = 0.005) -> bool:
+        """Whether a grasp at ``T_world_tcp`` (4, 4) failed before (its tcp within ``radius_m``)."""
+        return any(float(np.linalg.norm(T_world_tcp[:3, 3] - p)) < radius_m for p in self.failed_at)
 
     # -- poses ---------------------------------------------------------------------------------------
 
@@ -114,34 +132,6 @@ class PickPlanner:
             | (np.abs(cloud[:, 1]) > b.inner_y / 2 - margin_m)
         )
 
-    def _centre_on_part(
-        self, gc: GraspCandidate, target: ObservedPart, opening: float, reach: float
-    ) -> tuple[GraspCandidate, float, int]:
-        """Centre the grasp on the part's material between the pads.
-
-        The hints grasp across the bounding box; where the part is thinner there (a candlestick's stem)
-        the pads would close off-centre and push it sideways. The model's surface points inside the
-        pads' strip (22 mm wide, pad height) give the width actually held and its centre, to which the
-        tcp is moved along the closing axis.
-
-        Returns:
-            The re-centred grasp, the held width (metres) and the number of model points held.
-        """
-        T = target.T_world_object
-        model = self._model_points(target.name) @ T[:3, :3].T + T[:3, 3]
-        R, t = gc.T_world_tcp[:3, :3], gc.T_world_tcp[:3, 3]
-        local = (model - t) @ R
-        top = self.geometry.pad_top_m
-        strip = (np.abs(local[:, 1]) <= 0.011) & (local[:, 2] >= -top) & (local[:, 2] <= reach)
-        strip &= np.abs(local[:, 0]) <= opening / 2.0
-        if not strip.any():
-            return gc, 0.0, 0
-        x = local[strip, 0]
-        centre = 0.5 * (float(x.max()) + float(x.min()))
-        T_new = gc.T_world_tcp.copy()
-        T_new[:3, 3] = t + centre * R[:, 0]
-        return dataclasses.replace(gc, T_world_tcp=T_new), float(x.max() - x.min()), int(strip.sum())
-
     # -- planning ------------------------------------------------------------------------------------
 
     def _set_obstacles(self, parts: Sequence[ObservedPart]) -> list[int]:
@@ -175,6 +165,13 @@ class PickPlanner:
         order = sorted(range(len(parts)), key=lambda i: (-parts[i].T_world_object[2, 3], -parts[i].score))
         log: list[dict[str, Any]] = []
         for n_target, i in enumerate(order[: cfg.max_targets], start=1):
+            failures = self.failures_on(parts[i])
+            if failures >= cfg.max_failures_per_part:
+                reason = f"{failures} grasps of it failed (the tool's sensor): left for the end"
+                log.append(
+                    {"target": parts[i].ref, "class_name": parts[i].name, "grasps_tried": 0, "reason": reason}
+                )
+                continue
             plan, reason, tried = self._plan_target(parts[i], bodies[i], cloud, q0)
             log.append(
                 {"target": parts[i].ref, "class_name": parts[i].name, "grasps_tried": tried, "reason": reason}
@@ -189,58 +186,28 @@ class PickPlanner:
     def _plan_target(
         self, target: ObservedPart, target_body: int, cloud: FloatArray, q0: FloatArray
     ) -> tuple[PickPlan | None, str, int]:
-        cfg, spec = self.config, self.specs[target.name]
-        max_width = GRIPPER_MAX_OPENING_M - cfg.min_margin_m
-        candidates = grasp_candidates(
-            spec.grasps, spec.symmetry, spec.extents_m, target.T_world_object, max_width, cfg.min_top_down
-        )
-        if not candidates:
-            return None, "no grasp hint fits the gripper with a top-down approach", 0
-        others = cloud[~(self._target_mask(cloud, target) | self.bin_mask(cloud))]
-        counts = dict.fromkeys(
-            ("contact", "clearance", "ik", "grasp_collision", "approach", "lift", "path", "transfer"), 0
-        )
-        tried = 0
-        for base in candidates[: cfg.max_grasps]:
-            tried += 1
-            opening = min(GRIPPER_MAX_OPENING_M, base.width_m + cfg.opening_margin_m)
-            f_open = self.openings.finger_for(opening)
-            reach = self.openings.reach_for(base.width_m)
-            for back in cfg.shallower_steps_m:
-                if back > 0 and not pads_hold(base.depth_m, back, reach):
-                    break
-                gc, contact_width, n_contact = self._centre_on_part(
-                    base.shifted(back), target, opening, reach
-                )
-                if n_contact < cfg.min_contact_points:
-                    counts["contact"] += 1
-                    continue
-                f_closed = self.openings.finger_for(max(0.0, contact_width - 0.004))
-                if (
-                    finger_clearance(others, gc.T_world_tcp, opening, cfg.approach_m, self.geometry)
-                    > cfg.clearance_points
-                ):
-                    counts["clearance"] += 1
-                    continue
-                plan, failed = self._motions(gc, target, target_body, q0, opening, f_open, f_closed)
-                if plan is not None:
-                    return plan, "", tried
-                counts[failed] += 1
-                if failed != "grasp_collision":
-                    break  # shallower, IK and paths are alike: next candidate
-        worst = max(counts, key=lambda k: counts[k])
-        return None, f"no feasible grasp ({tried} tried; most failed at {worst}: {counts})", tried
+        """A plan for one target, or why there is none, and how many grasps were tried."""
+        raise NotImplementedError
 
     def _motions(
         self,
-        gc: GraspCandidate,
+        gc: ToolPose,
         target: ObservedPart,
         target_body: int,
         q0: FloatArray,
         opening: float,
         f_open: float,
         f_closed: float,
+        grasp_free: Callable[[FloatArray], bool] | None = None,
+        before_lift: Callable[[], None] | None = None,
     ) -> tuple[PickPlan | None, str]:
+        """Every motion of a pick with grasp ``gc``: the plan, or the stage that failed.
+
+        ``f_open``/``f_closed`` are the tool's state on the way in and while holding; ``grasp_free``
+        checks the tool at the grasp configuration beyond the approach's own test (the 2F-85's
+        closing stroke); ``before_lift`` runs once the way in is checked (to take away obstacles that
+        stand only for the way in).
+        """
         cfg, kin = self.config, self.kin
         kin.detach()
 
@@ -253,12 +220,7 @@ class PickPlanner:
         q_grasp = kin.ik(gc.T_world_tcp, REST_Q, rest_q=REST_Q, restarts=2, rng=self.rng)
         if q_grasp is None:
             return None, "ik"
-        # The 2F-85's pads travel on a four-bar linkage: closing from wide open they sweep about 10 mm
-        # further along the approach before they meet the part. A part lying flat on the floor is
-        # otherwise grasped with pads that close onto the floor and stall there, so the closing stroke
-        # is checked too (the part itself is allowed: the pads stop on it).
-        closing = np.linspace(f_open, max(f_open, f_closed), 5)
-        if any(kin.in_collision(q_grasp, float(f), ignore=(target_body,)) for f in closing):
+        if not free_open_but_target(q_grasp) or (grasp_free is not None and not grasp_free(q_grasp)):
             return None, "grasp_collision"
         q_pre = kin.ik(gc.retreat(cfg.approach_m), q_grasp, restarts=0)
         if q_pre is None or not free_open(q_pre):
@@ -274,6 +236,8 @@ class PickPlanner:
         if rise is None:
             return None, "approach"
         descend = rise[::-1].copy()
+        if before_lift is not None:
+            before_lift()
         T_lift = gc.T_world_tcp.copy()
         T_lift[2, 3] = max(T_lift[2, 3] + 0.05, cfg.lift_z_m)
         kin.attach(self._hulls[target.name], invert_transform(gc.T_world_tcp) @ target.T_world_object)

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from slprnet.demo.grasping import GraspCandidate
+from slprnet.demo.grasping import ToolPose
 
 __all__ = ["REST_Q", "ExecutionResult", "ObservedPart", "PickPlan", "PickerConfig"]
 
@@ -41,12 +41,26 @@ class PickerConfig:
         clearance_points: observed points tolerated in the fingers' way (sensor noise, dropouts).
         min_contact_points: model surface samples (of 1500) that must lie between the pads.
         target_exclusion_m: cloud points this close to the target's model belong to the target.
-        max_targets: targets tried per pick before giving up.
+        max_targets: targets tried per pick before giving up (above the parts of a bin: all are tried).
         max_grasps: grasp candidates tried per target.
+        max_failures_per_part: failed grasps (by the tool's own sensor) after which a part is not tried
+            again.
         planning_timeout_s: time limit of one RRTConnect query.
         joint_speed_rad_s: speed of the fastest joint along a path.
         transfer_speed_rad_s: the same while a part is held (slower: less inertia on the grip).
+        joint_accel_rad_s2: acceleration of the fastest joint at the start and end of a motion.
+        transfer_accel_rad_s2: the same while a part is held; with the arm's reach under a metre it keeps
+            the tool's acceleration under ``suction_design_acceleration_m_s2``.
         close_force: torque limit of the finger motor (sets the grip force).
+        suction_press_m: how far past the surface the suction cup's lip is driven (compresses the
+            bellows: a pose a millimetre or two off still seals).
+        suction_design_acceleration_m_s2: the transfer's acceleration a suction grasp must hold the part
+            through, besides its weight (:func:`~slprnet.demo.suction_grasps.suction_candidates`).
+        suction_min_hold_margin: the least margin of that hold.
+        min_seen_points: observed points of the target that must lie under the cup (the site is on a
+            face the camera sees, not one the estimate supposes).
+        suction_site_tolerance_m: a suction site must seal with the lip this far off it in any direction
+            (the estimated pose's error: a site that seals only where it is exactly fails on a real pose).
     """
 
     approach_m: float = 0.08
@@ -58,12 +72,20 @@ class PickerConfig:
     clearance_points: int = 4
     min_contact_points: int = 15
     target_exclusion_m: float = 0.008
-    max_targets: int = 6
+    max_targets: int = 12
     max_grasps: int = 24
+    max_failures_per_part: int = 2
     planning_timeout_s: float = 2.0
     joint_speed_rad_s: float = 1.2
     close_force: float = 200.0
     transfer_speed_rad_s: float = 0.8
+    joint_accel_rad_s2: float = 6.0
+    transfer_accel_rad_s2: float = 2.5
+    suction_press_m: float = 0.002
+    suction_design_acceleration_m_s2: float = 3.0
+    suction_min_hold_margin: float = 0.2
+    min_seen_points: int = 6
+    suction_site_tolerance_m: float = 0.001
 
 
 @dataclasses.dataclass
@@ -89,7 +111,7 @@ class PickPlan:
     """Everything a pick needs, planned before the robot moves."""
 
     target: ObservedPart
-    grasp: GraspCandidate
+    grasp: ToolPose
     opening_m: float
     q_grasp: FloatArray
     to_pregrasp: FloatArray
@@ -99,6 +121,9 @@ class PickPlan:
     planning_time_s: float
     grasps_tried: int
     targets_tried: int
+    # The held part's acceleration limit as a fraction of ``transfer_accel_rad_s2`` (a heavy part held off
+    # its centre by a suction cup is moved slower).
+    motion_scale: float = 1.0
 
 
 @dataclasses.dataclass
@@ -106,14 +131,17 @@ class ExecutionResult:
     """What happened in the simulation.
 
     Attributes:
-        closed_on_part: both finger pads touched the target body when the fingers stalled (None when the
-            caller gave no body to check).
-        finger_stall: finger joint position when the fingers stopped.
-        lifted: the target body rose with the gripper (None without a body).
+        on_target: the tool took hold of the target body: both finger pads touched it when the fingers
+            stalled, or the cup sealed on it (None when the caller gave no body to check).
+        finger_stall: finger joint position when the fingers stopped (open for the suction tool).
+        lifted: the target body rose with the tool (None without a body).
         sim_time_s: simulated seconds of the pick.
+        grip: the tool's account: the fingers' stall, or the seal (why not, the tilt, the load's least
+            margin, whether and when the part tore off).
     """
 
-    closed_on_part: bool | None
+    on_target: bool | None
     finger_stall: float
     lifted: bool | None
     sim_time_s: float
+    grip: dict[str, Any] = dataclasses.field(default_factory=dict)

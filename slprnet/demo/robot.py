@@ -52,15 +52,16 @@ class Robot:
         joints = joint_indices(p, self.body, cid)
         links = link_indices(p, self.body, cid)
         self.arm = [joints[name] for name in ARM_JOINTS]
-        self.drive = joints[DRIVE_JOINT]
+        # The suction tool has no moving joint: no drive, no linkage, no pads.
+        self.drive: int | None = joints.get(DRIVE_JOINT)
         self.tcp = links[TCP_LINK]
-        self.pads = [links[name] for name in PAD_LINKS]
+        self.pads = [links[name] for name in PAD_LINKS if name in links]
         self.gripper_links = [i for name, i in links.items() if name.startswith(GRIPPER_PREFIX)] + [self.tcp]
         for j in range(p.getNumJoints(self.body, physicsClientId=cid)):
             # Free joints must not drift under gravity: the default motors of pybullet hold velocity 0,
             # which the arm's position motors and the gear constraints then override.
             p.setJointMotorControl2(self.body, j, p.VELOCITY_CONTROL, force=0.0, physicsClientId=cid)
-        for name, multiplier in MIMIC_JOINTS:
+        for name, multiplier in MIMIC_JOINTS if self.drive is not None else ():
             c = p.createConstraint(
                 self.body,
                 self.drive,
@@ -93,10 +94,11 @@ class Robot:
         p, cid = self.p, self.cid
         for j, v in zip(self.arm, np.asarray(q, dtype=np.float64), strict=True):
             p.resetJointState(self.body, j, float(v), physicsClientId=cid)
-        p.resetJointState(self.body, self.drive, finger, physicsClientId=cid)
-        joints = joint_indices(p, self.body, cid)
-        for name, multiplier in MIMIC_JOINTS:
-            p.resetJointState(self.body, joints[name], multiplier * finger, physicsClientId=cid)
+        if self.drive is not None:
+            p.resetJointState(self.body, self.drive, finger, physicsClientId=cid)
+            joints = joint_indices(p, self.body, cid)
+            for name, multiplier in MIMIC_JOINTS:
+                p.resetJointState(self.body, joints[name], multiplier * finger, physicsClientId=cid)
         self.hold(q)
         self.set_gripper(finger)
 
@@ -106,6 +108,8 @@ class Robot:
         return np.array([s[0] for s in states])
 
     def finger(self) -> float:
+        if self.drive is None:
+            return FINGER_OPEN
         return float(self.p.getJointState(self.body, self.drive, physicsClientId=self.cid)[0])
 
     def tcp_pose(self) -> FloatArray:
@@ -130,7 +134,10 @@ class Robot:
         )
 
     def set_gripper(self, finger: float, force: float = 60.0) -> None:
-        """Drive ``finger_joint`` towards ``finger`` (0 open .. 0.8 closed) with at most ``force``."""
+        """Drive ``finger_joint`` towards ``finger`` (0 open .. 0.8 closed) with at most ``force``
+        (nothing to drive on the suction tool)."""
+        if self.drive is None:
+            return
         self.p.setJointMotorControl2(
             self.body,
             self.drive,

@@ -1,12 +1,12 @@
-"""The UR5e arm with a Robotiq 2F-85 gripper: its URDF, names, limits, and loading it into a pybullet client.
+"""The UR5e arm with its tool (a Robotiq 2F-85 gripper or a suction cup): URDF, names, limits, loading.
 
 Conventions: metres, radians, seconds; world frame of the bin (:mod:`slprnet.scenes.container`: origin at
 the centre of the bin floor's top face, z up). Poses are 4x4 ``T_world_frame`` matrices; pybullet
 quaternions are ``(x, y, z, w)`` as everywhere in the project.
 
-The tool frame ``tcp`` sits between the two finger pads: its z axis is the approach direction (out of
-the gripper, towards the part), its x axis the direction in which the fingers close. A grasp is the
-pose the ``tcp`` must reach.
+The tool frame ``tcp`` sits between the two finger pads (the suction tool's at its cup's lip): its z
+axis is the approach direction (out of the tool, towards the part), its x axis the direction in which
+the fingers close. A grasp is the pose the ``tcp`` must reach.
 
 Two pybullet clients load this model (``../shared/ENVIRONMENT.md``): the *physics* client runs the
 simulation (:class:`slprnet.demo.robot.Robot`), the *kinematics* client
@@ -29,10 +29,13 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from slprnet.demo.suction import SuctionCup
+
 __all__ = [
     "ARM_JOINTS",
     "GRIPPER_MAX_OPENING_M",
     "HOME_Q",
+    "TOOLS",
     "RobotModel",
     "compose_robot_urdf",
     "joint_indices",
@@ -64,7 +67,11 @@ MIMIC_JOINTS = (
 )
 PAD_LINKS = (GRIPPER_PREFIX + "left_inner_finger_pad", GRIPPER_PREFIX + "right_inner_finger_pad")
 TCP_LINK = "tcp"
+# The suction tool's bellows cup: soft, it gives way to parts (it still collides with the cell).
+CUP_LINK = GRIPPER_PREFIX + "cup"
 EXTENSION_LINK = "tool_extension"
+# The tools the demo's robot carries (:func:`compose_robot_urdf`).
+TOOLS = ("suction", "2f85")
 # Depth of the tcp below the gripper's base: the centre of the finger pads when closed on a part.
 TCP_DEPTH_M = 0.14
 FINGER_OPEN = 0.0
@@ -137,32 +144,89 @@ def _small_inertial(link: ET.Element, mass: float = 0.01) -> None:
 
 
 def compose_robot_urdf(
-    out_path: str | Path, extension_m: float = 0.15, extension_radius_m: float = 0.032
+    out_path: str | Path,
+    extension_m: float | None = None,
+    extension_radius_m: float = 0.032,
+    tool: str = "2f85",
+    cup: SuctionCup | None = None,
 ) -> Path:
-    """Write one URDF with the UR5e, a tool extension, the Robotiq 2F-85 and a ``tcp`` frame.
+    """Write one URDF with the UR5e, a tool extension, the tool and a ``tcp`` frame.
 
-    Gripper links and joints get the prefix ``gripper_`` (both models name a link ``base_link``); mesh
-    paths become absolute so the file works from any directory. The extension is a plain cylinder
-    between the tool flange and the gripper: with it the wrist stays above the rim of a 30 cm deep bin
-    while the fingers reach its floor (without it the wrist and forearm hit the walls).
+    Tool links and joints get the prefix ``gripper_`` (the arm and the 2F-85 both name a link
+    ``base_link``); mesh paths become absolute so the file works from any directory. The extension is a
+    plain cylinder between the tool flange and the tool: with it the wrist stays above the rim of a 30 cm
+    deep bin while the tool reaches its floor (without it the wrist and forearm hit the walls).
 
     Args:
         out_path: where to write the URDF.
-        extension_m: length of the tool extension (0 = gripper on the flange).
+        extension_m: length of the tool extension (0 = tool on the flange; default 0.15 m for the 2F-85,
+            none for the suction tool, whose long stem reaches the bin's floor by itself).
         extension_radius_m: its radius.
+        tool: ``"2f85"`` (the Robotiq 2F-85 of airo-models) or ``"suction"`` (a vacuum generator, stem
+            and bellows cup built from cylinders: :class:`~slprnet.demo.suction.SuctionCup`).
+        cup: the suction cup's geometry (default :class:`~slprnet.demo.suction.SuctionCup`).
 
     Returns:
         ``out_path``.
     """
+    if tool not in TOOLS:
+        raise ValueError(f"unknown tool {tool!r}; expected one of {', '.join(TOOLS)}")
+    if extension_m is None:
+        extension_m = 0.0 if tool == "suction" else 0.15
     if extension_m < 0:
         raise ValueError(f"extension_m must be >= 0, got {extension_m}")
     airo = _airo_dir()
     arm = _read_urdf(airo / "arms" / "ur5e" / "ur5e.urdf")
-    gripper = _read_urdf(airo / "grippers" / "robotiq_2f_85" / "urdf" / "robotiq_2f_85.urdf")
-    robot = ET.Element("robot", name="ur5e_robotiq_2f_85")
+    robot = ET.Element("robot", name=f"ur5e_{tool}")
     for element in arm:
         if element.tag in ("link", "joint"):
             robot.append(element)
+    ext = ET.SubElement(robot, "link", name=EXTENSION_LINK)
+    if extension_m > 0:
+        _cylinder(ext, extension_radius_m, extension_m, extension_m / 2, "0.6 0.6 0.65 1")
+    _small_inertial(ext, mass=0.3)
+    _fixed_joint(robot, "tool0-extension", "tool0", EXTENSION_LINK, 0.0)
+    if tool == "suction":
+        _suction_tool(robot, cup or SuctionCup(), extension_m)
+    else:
+        _robotiq_2f85(robot, airo, extension_m)
+    for link in robot.iter("link"):
+        _small_inertial(link)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    ET.ElementTree(robot).write(out, encoding="utf-8", xml_declaration=True)
+    return out
+
+
+def _cylinder(link: ET.Element, radius: float, length: float, z: float, rgba: str) -> None:
+    for tag in ("visual", "collision"):
+        node = ET.SubElement(link, tag)
+        ET.SubElement(node, "origin", xyz=f"0 0 {z}", rpy="0 0 0")
+        geometry = ET.SubElement(node, "geometry")
+        ET.SubElement(geometry, "cylinder", radius=f"{radius}", length=f"{length}")
+        if tag == "visual":
+            material = ET.SubElement(node, "material", name=f"{link.get('name')}-material")
+            ET.SubElement(material, "color", rgba=rgba)
+
+
+def _suction_tool(robot: ET.Element, cup: SuctionCup, extension_m: float) -> None:
+    """The vacuum generator's body, the stem and the cup along the tool's z axis, the tcp at the lip."""
+    parent, offset = EXTENSION_LINK, extension_m
+    for name, radius, length, rgba in (
+        ("base_link", cup.body_radius_m, cup.body_length_m, "0.2 0.2 0.22 1"),
+        ("stem", cup.stem_radius_m, cup.stem_length_m, "0.7 0.7 0.72 1"),
+        ("cup", cup.radius_m, cup.cup_height_m, "0.15 0.3 0.8 1"),
+    ):
+        link = ET.SubElement(robot, "link", name=GRIPPER_PREFIX + name)
+        _cylinder(link, radius, length, length / 2, rgba)
+        _fixed_joint(robot, f"{GRIPPER_PREFIX}{name}-mount", parent, GRIPPER_PREFIX + name, offset)
+        parent, offset = GRIPPER_PREFIX + name, length
+    ET.SubElement(robot, "link", name=TCP_LINK)
+    _fixed_joint(robot, "gripper-tcp", parent, TCP_LINK, offset)
+
+
+def _robotiq_2f85(robot: ET.Element, airo: Path, extension_m: float) -> None:
+    gripper = _read_urdf(airo / "grippers" / "robotiq_2f_85" / "urdf" / "robotiq_2f_85.urdf")
     for element in gripper:
         if element.tag == "link":
             element.set("name", GRIPPER_PREFIX + element.get("name", ""))
@@ -177,28 +241,10 @@ def compose_robot_urdf(
             if mimic is not None:
                 element.remove(mimic)
             robot.append(element)
-    ext = ET.SubElement(robot, "link", name=EXTENSION_LINK)
-    if extension_m > 0:
-        for tag in ("visual", "collision"):
-            node = ET.SubElement(ext, tag)
-            ET.SubElement(node, "origin", xyz=f"0 0 {extension_m / 2}", rpy="0 0 0")
-            geometry = ET.SubElement(node, "geometry")
-            ET.SubElement(geometry, "cylinder", radius=f"{extension_radius_m}", length=f"{extension_m}")
-            if tag == "visual":
-                material = ET.SubElement(node, "material", name="extension")
-                ET.SubElement(material, "color", rgba="0.6 0.6 0.65 1")
-    _small_inertial(ext, mass=0.3)
-    _fixed_joint(robot, "tool0-extension", "tool0", EXTENSION_LINK, 0.0)
     # In the tool frame the 2F-85 closes along x and points along z: the tcp frame's convention.
     _fixed_joint(robot, "extension-gripper", EXTENSION_LINK, GRIPPER_PREFIX + "base_link", extension_m)
     ET.SubElement(robot, "link", name=TCP_LINK)
     _fixed_joint(robot, "gripper-tcp", GRIPPER_PREFIX + "base_link", TCP_LINK, TCP_DEPTH_M)
-    for link in robot.iter("link"):
-        _small_inertial(link)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    ET.ElementTree(robot).write(out, encoding="utf-8", xml_declaration=True)
-    return out
 
 
 def _fixed_joint(robot: ET.Element, name: str, parent: str, child: str, z: float) -> None:
@@ -215,12 +261,22 @@ class RobotModel:
     urdf_path: Path
     base_position: tuple[float, float, float] = (-0.45, 0.0, 0.3)
     base_yaw: float = 0.0
+    tool: str = "2f85"
+    cup: SuctionCup = dataclasses.field(default_factory=SuctionCup)
 
     @classmethod
-    def build(cls, directory: str | Path | None = None, **kwargs: Any) -> RobotModel:
-        """Compose the URDF into ``directory`` (a temporary one by default)."""
+    def build(
+        cls,
+        directory: str | Path | None = None,
+        tool: str = "2f85",
+        cup: SuctionCup | None = None,
+        **kwargs: Any,
+    ) -> RobotModel:
+        """Compose the URDF with ``tool`` (:data:`TOOLS`) into ``directory`` (a temporary one by default)."""
         root = Path(directory) if directory is not None else Path(tempfile.mkdtemp(prefix="slprnet-robot-"))
-        return cls(compose_robot_urdf(root / "ur5e_robotiq.urdf"), **kwargs)
+        cup = cup or SuctionCup()
+        urdf = compose_robot_urdf(root / f"ur5e_{tool}.urdf", tool=tool, cup=cup)
+        return cls(urdf, tool=tool, cup=cup, **kwargs)
 
 
 # -- loading into a client -----------------------------------------------------------------------------

@@ -6,21 +6,25 @@ generator's (OpenCV optical frame, depth = z, ``T_world_camera`` from the genera
 
 The bin is filled by the scene generator's physics (:meth:`slprnet.scenes.physics.PhysicsWorld.drop`, the
 same drop that makes the training scenes); the resting parts are then re-created in this cell's physics
-client, which also holds the robot. Depth frames are ray cast by the generator's renderer and noised by
-its sensor model, so the service sees the kind of image it was trained on. The camera sees the bin only
-(the renderer casts the rays of the bin's image region); the robot waits out of view while it shoots.
+client, which also holds the robot, with their concave shapes (convex pieces,
+:mod:`slprnet.demo.collision`) where the drop used convex hulls. Depth frames are ray cast by the
+generator's renderer and noised by its sensor model, so the service sees the kind of image it was
+trained on. The camera sees the bin only (the renderer casts the rays of the bin's image region); the
+robot waits out of view while it shoots.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from slprnet.demo.collision import convex_pieces
 from slprnet.demo.kinematics import Kinematics
 from slprnet.demo.robot import Robot
 from slprnet.demo.robot_model import RobotModel, matrix_to_pose, pose_to_matrix
@@ -124,7 +128,8 @@ class BinPickingCell:
         objects: the part types that may be dropped (class ``c`` is ``objects[c - 1]``).
         scene_config: the scene generator's configuration: bin, camera, noise, depth scale, physics.
         layout: positions of robot, pedestal and tote.
-        robot_model: the robot (composed on the fly when None).
+        robot_model: the robot (composed on the fly when None, with ``tool``).
+        tool: the robot's tool when the model is composed here (``suction`` or ``2f85``).
         gui: open pybullet's GUI instead of a headless client.
     """
 
@@ -135,6 +140,7 @@ class BinPickingCell:
         layout: CellLayout | None = None,
         robot_model: RobotModel | None = None,
         gui: bool = False,
+        tool: str = "2f85",
     ) -> None:
         if not objects:
             raise ValueError("at least one object type is needed")
@@ -160,13 +166,15 @@ class BinPickingCell:
             contactERP=phys.contact_erp,
             physicsClientId=self.cid,
         )
-        model = robot_model or RobotModel.build(base_position=self.layout.robot_base)
+        model = robot_model or RobotModel.build(tool=tool, base_position=self.layout.robot_base)
         self.robot = Robot(model, self.cid)
         self.kin = Kinematics(model)
         self._statics()
         self.parts: list[Part] = []
         self._shapes: dict[int, tuple[int, int]] = {}
         self.sim_time = 0.0
+        # Called after every physics step (the suction cup watches its load there).
+        self.step_hooks: list[Callable[[], None]] = []
         self.T_world_camera = scene_config.T_world_camera
         self.T_camera_world = invert_transform(self.T_world_camera)
         self.renderer = DepthRenderer(
@@ -226,7 +234,7 @@ class BinPickingCell:
         if k not in self._shapes:
             p, cid, obj = self.p, self.cid, self.objects[k]
             shape = p.createCollisionShape(
-                p.GEOM_MESH, vertices=obj.hull_vertices.tolist(), physicsClientId=cid
+                p.GEOM_MESH, fileName=str(self.collision_file(k)), physicsClientId=cid
             )
             visual = p.createVisualShape(
                 p.GEOM_MESH,
@@ -237,6 +245,11 @@ class BinPickingCell:
             )
             self._shapes[k] = (shape, visual)
         return self._shapes[k]
+
+    def collision_file(self, k: int) -> Path:
+        """The convex pieces of object ``k``'s mesh (:func:`~slprnet.demo.collision.convex_pieces`)."""
+        obj = self.objects[k]
+        return convex_pieces(obj.vertices, obj.faces, self.p)
 
     def fill(self, n_parts: int, rng: np.random.Generator) -> list[Part]:
         """Drop ``n_parts`` parts of random classes into the bin with the scene generator's physics.
@@ -294,7 +307,9 @@ class BinPickingCell:
     def step(self, n: int = 1) -> None:
         for _ in range(n):
             self.p.stepSimulation(physicsClientId=self.cid)
-        self.sim_time += n * self.time_step
+            self.sim_time += self.time_step
+            for hook in self.step_hooks:
+                hook()
 
     def settle(self, max_seconds: float, speed_m_s: float = 0.01) -> None:
         """Step until every part is slower than ``speed_m_s`` (checked every 50 ms), for ``max_seconds``

@@ -8,8 +8,11 @@ Conventions (once, for the whole project):
   (synthetic images need none; a real camera's images are undistorted before they get here).
 - A depth image holds the *z coordinate* of the surface point seen by each pixel (not the distance along
   the ray), so back-projection is ``p = ((u - cx) z / fx, (v - cy) z / fy, z)``.
-- A raw depth image holds integer (or float) units; ``z = raw * depth_scale`` metres. ``0``, negative and
-  non-finite values mean *no data*: :func:`depth_to_metres` writes them as ``0``, and back-projection skips
+- A raw depth image holds integer (or float) units; ``z = offset + scale * raw`` metres
+  (:class:`DepthEncoding`: ``scale`` is the usual ``depth_scale``; ``offset`` is a camera's or dataset's
+  near clip, e.g. ``clip_start`` of an encoding ``clip_start + (clip_end - clip_start) * v / 65535``). The
+  encoding's ``invalid`` raw values (``0`` unless told otherwise; e.g. ``65535``), non-finite values and
+  any ``z <= 0`` mean *no data*: :func:`depth_to_metres` writes them as ``0``, and back-projection skips
   them.
 - Images are ``(H, W)`` arrays, row-major; flat pixel index ``i = v * W + u``.
 
@@ -29,6 +32,7 @@ FloatArray = npt.NDArray[np.float64]
 
 __all__ = [
     "CameraIntrinsics",
+    "DepthEncoding",
     "backproject",
     "check_depth_image",
     "depth_to_metres",
@@ -153,26 +157,63 @@ def check_depth_image(depth: object) -> None:
         raise ValueError(f"depth image is empty: shape {depth.shape}")
 
 
-def depth_to_metres(depth: npt.ArrayLike, depth_scale: float) -> FloatArray:
-    """Raw depth units to metres: ``z = raw * depth_scale``; no-data pixels become ``0``.
+@dataclasses.dataclass(frozen=True)
+class DepthEncoding:
+    """How a raw depth image's values become metres: ``z = offset + scale * raw``.
 
-    Args:
-        depth: ``(H, W)`` raw depth (e.g. uint16 in ``depth_scale`` units, or float metres with scale 1).
-        depth_scale: metres per depth unit (0.001 for millimetres; 1.0 for an image in metres).
-
-    Returns:
-        ``(H, W)`` float64 metres; pixels with ``0``, negative or non-finite ``z`` are ``0``.
+    Attributes:
+        scale: metres per depth unit (0.001 for millimetres; 1.0 for an image in metres), positive.
+        offset: metres added to every value (the near clip of a range encoding), finite.
+        invalid: raw values that mean no measurement (finite; non-finite values always do).
 
     Raises:
-        ValueError: ``depth_scale`` not positive and finite.
+        ValueError: a scale that is not positive and finite, a non-finite offset or invalid value.
     """
-    _check_positive("depth_scale", depth_scale)
-    z = np.asarray(depth).astype(np.float64) * depth_scale
-    with np.errstate(invalid="ignore"):
-        valid = np.isfinite(z) & (z > 0)
-    if not valid.all():
-        z = np.where(valid, z, 0.0)
-    return z
+
+    scale: float
+    offset: float = 0.0
+    invalid: tuple[float, ...] = (0.0,)
+
+    def __post_init__(self) -> None:
+        _check_positive("depth_scale", self.scale)
+        if not math.isfinite(self.offset):
+            raise ValueError(f"depth_offset must be a finite number of metres, got {self.offset}")
+        bad = [v for v in self.invalid if not math.isfinite(v)]
+        if bad:
+            raise ValueError(f"depth_invalid values must be finite (NaN is always no data), got {bad}")
+
+    @classmethod
+    def of(cls, value: DepthEncoding | float) -> DepthEncoding:
+        """``value`` itself, or the scale-only encoding of a number (0 = no data)."""
+        return value if isinstance(value, DepthEncoding) else cls(float(value))
+
+    def to_metres(self, depth: npt.ArrayLike) -> FloatArray:
+        """``(H, W)`` float64 metres of a raw image; no-data pixels ``0``."""
+        raw = np.asarray(depth).astype(np.float64)
+        z = self.offset + raw * self.scale
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(z) & (z > 0)
+            for value in self.invalid:
+                valid &= raw != value
+        if not valid.all():
+            z = np.where(valid, z, 0.0)
+        return z
+
+
+def depth_to_metres(depth: npt.ArrayLike, encoding: DepthEncoding | float) -> FloatArray:
+    """Raw depth values to metres: ``z = offset + scale * raw`` (a number is the scale, 0 = no data).
+
+    Args:
+        depth: ``(H, W)`` raw depth (e.g. uint16 in ``scale`` units, or float metres with scale 1).
+        encoding: a :class:`DepthEncoding`, or metres per depth unit (0.001 for millimetres).
+
+    Returns:
+        ``(H, W)`` float64 metres; no-data pixels (invalid raw values, non-finite or ``z <= 0``) are ``0``.
+
+    Raises:
+        ValueError: a scale that is not positive and finite.
+    """
+    return DepthEncoding.of(encoding).to_metres(depth)
 
 
 def _check_stride(stride: int) -> None:
@@ -223,30 +264,34 @@ def backproject(
 
 
 def depth_to_points(
-    depth: npt.NDArray[Any], intrinsics: CameraIntrinsics, depth_scale: float, stride: int = 1
+    depth: npt.NDArray[Any],
+    intrinsics: CameraIntrinsics,
+    encoding: DepthEncoding | float,
+    stride: int = 1,
 ) -> FloatArray:
     """Back-project a raw depth image to a camera-frame point cloud (metres).
 
-    Pixels with depth 0 (no measurement), negative, NaN or Inf are skipped.
+    No-data pixels (the encoding's invalid values, NaN, Inf, ``z <= 0``) are skipped.
 
     Args:
-        depth: ``(H, W)`` unsigned-integer (e.g. uint16 in ``depth_scale`` units) or floating array.
+        depth: ``(H, W)`` unsigned-integer (e.g. uint16 in ``scale`` units) or floating array.
         intrinsics: the camera, with ``H, W`` matching ``depth``.
-        depth_scale: metres per depth unit (0.001 for millimetres; 1.0 for a float image in metres).
+        encoding: a :class:`DepthEncoding`, or metres per depth unit (0.001 for millimetres; 1.0 for a
+            float image in metres).
         stride: keep every ``stride``-th row and column (>= 1).
 
     Returns:
         ``(P, 3)`` float64 points, row-major pixel order (v then u).
 
     Raises:
-        ValueError: bad depth shape/dtype, a camera of another size, a bad ``depth_scale`` or ``stride``.
+        ValueError: bad depth shape/dtype, a camera of another size, a bad encoding or ``stride``.
     """
     check_depth_image(depth)
     if depth.shape != intrinsics.shape:
         raise ValueError(
             f"depth has shape {depth.shape}, camera is {intrinsics.height}x{intrinsics.width} (H x W)"
         )
-    metres = depth_to_metres(depth, depth_scale)
+    metres = depth_to_metres(depth, encoding)
     _check_stride(stride)
     points, _ = backproject(metres, intrinsics, stride)
     return points

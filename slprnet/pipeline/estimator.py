@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from slprnet.geometry.camera import CameraIntrinsics, depth_to_points
+from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding, depth_to_points
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.model_info import ModelInfo
@@ -352,18 +352,19 @@ class PoseEstimator:
         self,
         depth: np.ndarray,
         intrinsics: CameraIntrinsics,
-        depth_scale: float,
+        encoding: DepthEncoding | float,
         options: EstimateOptions | None = None,
         stride: int = 1,
         deadline: Deadline | None = None,
     ) -> EstimateResult:
-        """Instances in a depth image ``(H, W)`` of ``intrinsics``'s size, in ``depth_scale`` metres per
-        unit (see :func:`~slprnet.geometry.camera.depth_to_points`).
+        """Instances in a depth image ``(H, W)`` of ``intrinsics``'s size, its values read by ``encoding``
+        (a :class:`~slprnet.geometry.camera.DepthEncoding`, or metres per unit; see
+        :func:`~slprnet.geometry.camera.depth_to_points`).
 
         ``timing_ms["preprocess"]`` includes the back-projection.
         """
         start = time.perf_counter()
-        points = depth_to_points(depth, intrinsics, depth_scale, stride=stride)
+        points = depth_to_points(depth, intrinsics, encoding, stride=stride)
         t_depth = _ms(start)
         result = self.estimate(points, options, deadline)
         result.timing_ms["preprocess"] += t_depth

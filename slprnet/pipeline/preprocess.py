@@ -223,7 +223,7 @@ def depth_to_points(
     fy: float,
     cx: float,
     cy: float,
-    depth_scale: float,
+    encoding: camera.DepthEncoding | float,
     stride: int = 1,
 ) -> np.ndarray:
     """:func:`slprnet.geometry.camera.depth_to_points` with the intrinsics as four numbers, the image
@@ -232,7 +232,7 @@ def depth_to_points(
 
     Raises:
         ValueError: bad depth shape/dtype, intrinsics (a principal point outside the image included),
-            depth_scale or stride.
+            encoding or stride.
     """
     intrinsics = CameraIntrinsics.for_image(depth, fx, fy, cx, cy)
-    return camera.depth_to_points(depth, intrinsics, depth_scale, stride=stride)
+    return camera.depth_to_points(depth, intrinsics, encoding, stride=stride)

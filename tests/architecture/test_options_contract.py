@@ -30,7 +30,7 @@ STREAM_ONLY = {"track"}
 SINGLE_ONLY = {"track_id"}
 # Options that are fields of EstimatePosesRequest rather than of its options message.
 REQUEST_FIELDS = {"frame_id"}
-INTRINSICS = {"fx", "fy", "cx", "cy", "depth_scale", "width", "height"}
+INTRINSICS = {"fx", "fy", "cx", "cy", "depth_scale", "depth_offset", "depth_invalid", "width", "height"}
 # The request's deadline: HTTP's query, gRPC's own call deadline; the SDK's ``timeout`` argument sends it.
 DEADLINE = {"timeout"}
 

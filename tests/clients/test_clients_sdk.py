@@ -73,6 +73,30 @@ def test_cloud_and_depth_results_are_typed_and_agree(url, api_key, scene) -> Non
     assert a.shape == b.shape and np.abs(a - b).max() < 2e-3
 
 
+def test_a_range_encoded_frame_as_a_camera_writes_it(url, api_key, scene) -> None:
+    """depth = offset + scale * v with 65535 for no data (a renderer's or a dataset's encoding, here
+    v = 0 at 0.3 m): sent as it is, with its offset and invalid value, it gives the answer of the same
+    frame in plain units; with the scale only it would have been garbage."""
+    units = scene.depth_u16().astype(np.int64)
+    near_units = 3000  # 0.3 m: every measured pixel of the scene lies beyond
+    assert units[units > 0].min() > near_units
+    raw = np.where(units > 0, units - near_units, 65535).astype(np.uint16)
+    offset = near_units * DEPTH_SCALE
+    with PoseClient(url, api_key=api_key) as client:
+        plain = client.estimate_depth(scene.depth_u16(), K, DEPTH_SCALE)
+        ranged = client.estimate_depth(raw, K, DEPTH_SCALE, depth_offset=offset, depth_invalid=[65535])
+        frame = Frame(depth=raw, depth_scale=DEPTH_SCALE, depth_offset=offset, depth_invalid=[65535])
+        streamed = list(client.stream([frame], intrinsics=K))
+        with pytest.raises(ValueError, match="depth_offset must be a finite number"):
+            client.estimate_depth(raw, K, 1e-3, depth_offset=float("nan"))
+    assert len(plain.detections) >= 1
+    a = np.array(sorted(d.position.tolist() for d in plain.detections))
+    for result in (ranged, streamed[0].result):
+        assert result is not None
+        b = np.array(sorted(d.position.tolist() for d in result.detections))
+        assert a.shape == b.shape and np.abs(a - b).max() < 2e-3
+
+
 def test_http_and_grpc_give_the_same_detections(urls, api_key, scene) -> None:
     results = {}
     for name, u in urls.items():

@@ -108,6 +108,7 @@ def test_cli_runs_the_chain_against_a_server(tmp_path: Path) -> None:
     [
         (["--picks", "0"], "positive integer"),
         (["--parts", "5-2"], "MIN <= MAX"),
+        (["--tool", "magnet"], "invalid choice: 'magnet'"),
         (["--server", "ftp://x:1"], "must start with http://"),
         (["--server", "http://127.0.0.1:9"], "cannot reach the pose service"),
         (["--model", "/nonexistent/model.onnx"], "no trained model at /nonexistent/model.onnx"),

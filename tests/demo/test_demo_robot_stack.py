@@ -127,10 +127,31 @@ def test_flat_gears_are_held_between_the_pads(tmp_path, catalog) -> None:
     report = run_episode(
         SimulatedPoses(("gear",)),
         tmp_path,
-        DemoConfig(picks=5, seed=0, objects=("gear",), snapshots=False),
+        DemoConfig(picks=5, seed=0, objects=("gear",), snapshots=False, tool="2f85"),
         catalog=catalog,
     )
     assert report["picks"] == 5, report["stop_reason"]
     detail = json.dumps(report["picks_detail"], indent=1)[:3000]
-    assert all(entry["fingers_closed_on_part"] for entry in report["picks_detail"]), detail
+    assert all(entry["gripped_target"] for entry in report["picks_detail"]), detail
     assert report["successes"] == 5, detail
+
+
+def test_finger_grasps_from_the_mesh_squeeze_opposite_faces() -> None:
+    import trimesh
+
+    from slprnet.demo.finger_grasps import antipodal_grasps
+
+    box = trimesh.creation.box([0.06, 0.04, 0.025])
+    hints = antipodal_grasps(box.vertices, box.faces, max_width_m=0.05)
+    assert hints
+    for h in hints:
+        # Across the 40 mm or the 25 mm side (the 60 mm one is wider than the gripper), through the box.
+        axis = int(np.argmax(np.abs(h.closing)))
+        assert abs(abs(h.closing[axis]) - 1.0) < 1e-6 and axis in (1, 2)
+        assert h.width_m == pytest.approx([0.06, 0.04, 0.025][axis], abs=1e-4)
+        assert np.all(np.abs(h.position) <= np.array([0.03, 0.02, 0.0125]) + 1e-9)
+        assert abs(float(h.approach @ h.closing)) < 1e-9
+    # On a ball every diameter is antipodal: its grasps span it.
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
+    spans = [h.width_m for h in antipodal_grasps(ball.vertices, ball.faces, 0.07)]
+    assert spans and all(w == pytest.approx(0.04, abs=0.002) for w in spans)

@@ -13,6 +13,7 @@ import trimesh
 
 from slprnet.geometry.camera import (
     CameraIntrinsics,
+    DepthEncoding,
     backproject,
     check_depth_image,
     depth_to_metres,
@@ -114,6 +115,34 @@ def test_back_projection_hand_computed_and_holes() -> None:
     points, pixel = backproject(metres, k, stride=2)
     np.testing.assert_array_equal(pixel, [0])
     np.testing.assert_allclose(points, expected[:1], atol=1e-7)
+
+
+def test_a_range_encoding_with_an_offset_and_an_invalid_value() -> None:
+    # depth = clip_start + (clip_end - clip_start) v / 65535, 65535 = no data (a renderer's encoding).
+    near, far = 0.3, 1.5
+    enc = DepthEncoding(scale=(far - near) / 65535, offset=near, invalid=(65535.0,))
+    raw = np.array([[0, 32768, 65535], [65534, 1, 0]], dtype=np.uint16)
+    z = depth_to_metres(raw, enc)
+    assert z[0, 0] == pytest.approx(near) and z[1, 1] == pytest.approx(near + enc.scale)
+    assert z[0, 2] == 0.0 and z[1, 0] == pytest.approx(far - enc.scale)
+    # 0 is a measurement here (the near clip), because invalid names 65535 only.
+    assert z[1, 2] == pytest.approx(near)
+    # Scale only: 0 is no data, 65535 is 6.5535 m of garbage.
+    plain = depth_to_metres(raw, 1e-4)
+    assert plain[0, 0] == 0.0 and plain[0, 2] == pytest.approx(6.5535)
+    assert DepthEncoding.of(1e-3) == DepthEncoding(1e-3) and DepthEncoding.of(enc) is enc
+    k = CameraIntrinsics(fx=10.0, fy=10.0, cx=1.0, cy=0.5, width=3, height=2)
+    assert len(depth_to_points(raw, k, enc)) == 5 and len(depth_to_points(raw, k, 1e-4)) == 4
+    # A float image with NaN holes and an offset: NaN stays no data.
+    f = np.array([[np.nan, 0.2]], dtype=np.float32)
+    assert depth_to_metres(f, DepthEncoding(1.0, offset=0.1)).tolist() == [[0.0, pytest.approx(0.3)]]
+    for bad, message in (
+        ({"scale": 0.0}, "depth_scale must be a positive finite number"),
+        ({"scale": 1e-3, "offset": float("inf")}, "depth_offset must be a finite number"),
+        ({"scale": 1e-3, "invalid": (float("nan"),)}, "depth_invalid values must be finite"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            DepthEncoding(**bad)
 
 
 def test_backproject_inverts_projection_and_directions_have_unit_z() -> None:

@@ -193,7 +193,7 @@ def test_options_filter_classes_roi_and_count(scene) -> None:
 def test_depth_image_input(scene) -> None:
     est, _ = make(scene)
     depth = np.round(scene[0].depth / 1e-4).astype(np.uint16)  # 0.1 mm units
-    result = est.estimate_depth(depth, CameraIntrinsics.for_image(depth, FX, FY, CX, CY), depth_scale=1e-4)
+    result = est.estimate_depth(depth, CameraIntrinsics.for_image(depth, FX, FY, CX, CY), encoding=1e-4)
     assert len(result.instances) == 3
     for _, dt, dr, _ in match(result.instances, scene[1]):
         assert dt < 1e-3 and dr < 1.0

@@ -87,7 +87,7 @@ def test_depth_to_points_hand_computed() -> None:
     depth[2, 5] = 500  # (u, v) = (5, 2)
     depth[3, 1] = 2000  # (u, v) = (1, 3)
     fx, fy, cx, cy = 100.0, 200.0, 2.5, 1.5
-    pts = depth_to_points(depth, fx, fy, cx, cy, depth_scale=0.001)
+    pts = depth_to_points(depth, fx, fy, cx, cy, encoding=0.001)
     # Row-major order: v = 0, then 2, then 3.  x = (u - cx) z / fx, y = (v - cy) z / fy.
     expected = np.array(
         [
@@ -114,13 +114,13 @@ def test_depth_to_points_hand_computed() -> None:
         ({"fx": np.inf}, r"fx must be a positive"),
         ({"cx": 6.5}, r"cx=6.5 lies outside the image \(width 6: expected 0..5\)"),
         ({"cy": -0.1}, r"cy=-0.1 lies outside the image \(height 4"),
-        ({"depth_scale": 0.0}, r"depth_scale must be a positive"),
+        ({"encoding": 0.0}, r"depth_scale must be a positive"),
         ({"stride": 0}, r"stride must be an integer >= 1"),
         ({"stride": 1.5}, r"stride must be an integer >= 1"),
     ],
 )
 def test_depth_intrinsics_errors(kwargs: dict, match: str) -> None:
-    args = {"fx": 100.0, "fy": 100.0, "cx": 2.5, "cy": 1.5, "depth_scale": 0.001, "stride": 1} | kwargs
+    args = {"fx": 100.0, "fy": 100.0, "cx": 2.5, "cy": 1.5, "encoding": 0.001, "stride": 1} | kwargs
     with pytest.raises(ValueError, match=match):
         depth_to_points(np.ones((4, 6), np.uint16), **args)
 

@@ -47,16 +47,20 @@ class Intrinsics(_message.Message):
     def __init__(self, fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
 
 class DepthImage(_message.Message):
-    __slots__ = ("data", "encoding", "intrinsics", "depth_scale")
+    __slots__ = ("data", "encoding", "intrinsics", "depth_scale", "depth_offset", "depth_invalid")
     DATA_FIELD_NUMBER: _ClassVar[int]
     ENCODING_FIELD_NUMBER: _ClassVar[int]
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
     DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_OFFSET_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_INVALID_FIELD_NUMBER: _ClassVar[int]
     data: bytes
     encoding: DepthEncoding
     intrinsics: Intrinsics
     depth_scale: float
-    def __init__(self, data: _Optional[bytes] = ..., encoding: _Optional[_Union[DepthEncoding, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ...) -> None: ...
+    depth_offset: float
+    depth_invalid: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, data: _Optional[bytes] = ..., encoding: _Optional[_Union[DepthEncoding, str]] = ..., intrinsics: _Optional[_Union[Intrinsics, _Mapping]] = ..., depth_scale: _Optional[float] = ..., depth_offset: _Optional[float] = ..., depth_invalid: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Vector3(_message.Message):
     __slots__ = ("x", "y", "z")
