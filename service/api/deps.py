@@ -157,11 +157,12 @@ def timeout_param(
     timeout: Annotated[
         float | None,
         Query(
-            gt=0,
+            ge=0.05,
             le=86400,
             description="seconds the client will wait for the answer (its own deadline): the estimate stops "
             "when they have passed and the answer is 504 deadline-exceeded, which a client should not "
-            "retry as it is; the server's SLPRNET_REQUEST_TIMEOUT_S (120) bounds it",
+            "retry as it is; the server's SLPRNET_REQUEST_TIMEOUT_S (120) bounds it. Under 50 ms no "
+            "estimate can finish, so a shorter deadline is refused as bad input",
             examples=[10.0],
         ),
     ] = None,
