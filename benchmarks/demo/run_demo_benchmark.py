@@ -66,6 +66,8 @@ def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
     for r in reports:
         for part in r.get("parts_left", []):
             key = part["reason"].split(" (")[0]
+            if key.startswith("detected at score"):
+                key = "detected below the score picked"
             left[key] = left.get(key, 0) + 1
     details = [d for r in reports for d in r["picks_detail"]]
     return {
