@@ -64,6 +64,9 @@ class Kinematics:
         self.n_joints = p.getNumJoints(self.body, physicsClientId=self.cid)
         self.static: list[int] = []
         self.obstacles: list[int] = []
+        # Collision shapes loaded from files, by path: a planner places a part's shape once per grasp
+        # it checks, and pybullet shares one shape between bodies.
+        self._file_shapes: dict[str, int] = {}
         # Robot links allowed to touch a given static body (the base stands on its pedestal).
         self._touching: dict[int, set[int]] = {}
         self.base_links = {-1} | {
@@ -145,7 +148,10 @@ class Kinematics:
     def add_shape_file(self, path: str, T_world: npt.ArrayLike) -> int:
         """An obstacle whose shape is a mesh file (a compound of convex pieces) at ``T_world`` (4, 4)."""
         p, cid = self.p, self.cid
-        shape = p.createCollisionShape(p.GEOM_MESH, fileName=str(path), physicsClientId=cid)
+        shape = self._file_shapes.get(str(path))
+        if shape is None:
+            shape = int(p.createCollisionShape(p.GEOM_MESH, fileName=str(path), physicsClientId=cid))
+            self._file_shapes[str(path)] = shape
         pos, quat = matrix_to_pose(T_world)
         body = int(p.createMultiBody(0.0, shape, -1, pos, quat, physicsClientId=cid))
         self.obstacles.append(body)
