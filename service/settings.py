@@ -113,6 +113,9 @@ class Settings(BaseSettings):
             every tracked part).
         pose_rotation_stage: use the model's rotation stage (``slprnet_rotation.onnx`` beside the model)
             when it has one: the pose search starts from its hypotheses; false searches uniform starts.
+        pose_calibration: score searched parts by the model's score calibration
+            (``slprnet_calibration.json`` beside the model) when it has one: a score is then the
+            probability that the pose is right; false reports the search's fit.
         pose_hypotheses: rotation-stage hypotheses per part and class (:attr:`PostprocessConfig.hypotheses
             <slprnet.pipeline.config.PostprocessConfig.hypotheses>`).
         pose_fallback_score: a part whose best pose from the hypotheses scores below this is searched
@@ -169,6 +172,7 @@ class Settings(BaseSettings):
     )
     pose_track_verify_ratio: float = Field(default=PostprocessConfig().track_verify_ratio, ge=0.0, le=1.0)
     pose_rotation_stage: bool = True
+    pose_calibration: bool = True
     pose_hypotheses: int = Field(default=PostprocessConfig().hypotheses, ge=1, le=64)
     pose_fallback_score: float = Field(default=PostprocessConfig().fallback_score, ge=0.0, le=1.0)
     tls_cert: Path | None = None

@@ -25,6 +25,7 @@ SERVER_FIXTURES = frozenset({"server", "overload_server", "apikey_server", "mode
 SERVER_FILES = frozenset(
     {
         "clients/test_clients_proto.py",
+        "clients/test_clients_ros2.py",
         "clients/test_clients_sdk.py",
         "demo/test_demo_episode.py",
         "service/test_service_bad_input.py",

@@ -298,7 +298,8 @@ class ModelInfo:
     ``default_roi`` is the camera-frame box ``(xmin, ymin, zmin, xmax, ymax, zmax)`` the server crops a
     frame sent without an roi to (the model's training crop, the bin's cavity), or None for no crop.
     ``rotation_stage`` describes the model's rotation stage, or None when it has none (or the server
-    does not use it).
+    does not use it). ``score_calibrated``: a detection's score is the probability that its pose is right
+    (the model's score calibration); otherwise the share of the part's visible side the depth confirms.
     """
 
     name: str
@@ -310,6 +311,7 @@ class ModelInfo:
     classes: tuple[ClassInfo, ...]
     default_roi: tuple[float, ...] | None = None
     rotation_stage: RotationStageInfo | None = None
+    score_calibrated: bool = False
 
     @property
     def class_names(self) -> list[str]:
@@ -339,6 +341,7 @@ class ModelInfo:
                 int(data["rotation_stage"]["crop_points"]),
                 int(data["rotation_stage"]["hypotheses"]),
             ),
+            score_calibrated=bool(data.get("score_calibrated", False)),
         )
 
     @classmethod
@@ -371,6 +374,7 @@ class ModelInfo:
             )
             if msg.HasField("rotation_stage")
             else None,
+            score_calibrated=bool(msg.score_calibrated),
         )
 
 

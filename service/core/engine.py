@@ -240,6 +240,7 @@ class InferenceEngine:
                 }
                 for c in self.estimator.classes
             ],
+            "score_calibrated": self.estimator.calibration is not None,
             "rotation_stage": None
             if stage is None
             else {

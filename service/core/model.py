@@ -67,7 +67,11 @@ def build_estimator(settings: Settings, quiet: bool = False) -> tuple[PoseEstima
     path = Path(settings.model_path)
     try:
         model = load_model(
-            path, settings.intra_op_threads, settings.inter_op_threads, settings.pose_rotation_stage
+            path,
+            settings.intra_op_threads,
+            settings.inter_op_threads,
+            settings.pose_rotation_stage,
+            settings.pose_calibration,
         )
         info = model.info
     except FileNotFoundError:

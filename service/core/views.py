@@ -174,3 +174,9 @@ class ModelInfoResponse(BaseModel):
         default=None,
         description="the model's rotation stage; null: it has none, or the server does not use it",
     )
+    score_calibrated: bool = Field(
+        default=False,
+        description="whether a detection's score is the probability that its pose is right (the model's "
+        "score calibration, fitted on held-out bins); false: the share of the part's visible side the "
+        "depth data confirms",
+    )

@@ -112,4 +112,5 @@ def model_info_to_proto(info: ModelInfoResponse) -> Any:
         rotation_stage=None
         if info.rotation_stage is None
         else pb.RotationStage(**info.rotation_stage.model_dump()),
+        score_calibrated=info.score_calibrated,
     )

@@ -61,7 +61,18 @@ def register(parser: argparse.ArgumentParser) -> None:
     )
     gen.add_argument("--depth-scale", type=float, default=None, help="metres per depth unit (0.0001)")
     gen.add_argument(
-        "--preset", choices=("easy", "hard"), default=None, help="easy or hard (the standard test)"
+        "--preset",
+        choices=("easy", "hard", "cell"),
+        default=None,
+        help="easy, hard (the standard test) or cell (hard with distractors and a structured-light"
+        " sensor's artefacts)",
+    )
+    gen.add_argument(
+        "--distractors",
+        default=None,
+        metavar="MIN,MAX",
+        help="objects that are not classes (catalog parts, procedural clutter) per scene, labelled"
+        " background; 0 for none (none; cell: 2,8)",
     )
     gen.add_argument("--overwrite", action="store_true", help="replace a dataset already in --out")
     gen.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -152,7 +163,23 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             raise CliError(f"--intrinsics: {exc}") from None
     if args.depth_scale is not None:
         over["depth_scale"] = args.depth_scale
+    if args.distractors is not None:
+        over["distractors"] = _distractors(args.distractors)
     return over
+
+
+def _distractors(text: str) -> Any:
+    from slprnet.scenes.distractors import DistractorConfig
+
+    if text.strip() == "0":
+        return None
+    lo, hi = _floats(text, 2, "--distractors")
+    if not (lo.is_integer() and hi.is_integer()):
+        raise CliError(f"--distractors must be two whole numbers MIN,MAX, got {text!r}")
+    try:
+        return DistractorConfig(min_count=int(lo), max_count=int(hi))
+    except ValueError as exc:
+        raise CliError(f"--distractors: {exc}") from None
 
 
 def _generate(args: argparse.Namespace) -> int:

@@ -36,6 +36,11 @@ def register(parser: argparse.ArgumentParser) -> None:
         help="ignore the model's rotation stage: search every part from the uniform starts",
     )
     parser.add_argument(
+        "--no-calibration",
+        action="store_true",
+        help="ignore the model's score calibration: scores are the pose search's fits",
+    )
+    parser.add_argument(
         "--fallback-score",
         type=float,
         default=None,
@@ -112,6 +117,7 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
                 sampler=sampler,
                 num_samples=args.points,
                 rotation_stage=not args.no_rotation_stage,
+                calibration=not args.no_calibration,
             )
         except (FileNotFoundError, ValueError) as exc:
             raise CliError(str(exc)) from None

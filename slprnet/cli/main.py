@@ -21,10 +21,12 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("train", "slprnet.cli.train", "train SLPRNet on generated scenes"),
     ("rotation", "slprnet.cli.rotation", "build crops for, train and export the per-instance rotation stage"),
     ("eval", "slprnet.cli.evaluate", "evaluate a model or a baseline with the Siléane protocol"),
+    ("calibrate", "slprnet.cli.calibrate", "fit the score calibration of a model on held-out bins"),
     ("export", "slprnet.cli.export", "export a checkpoint to ONNX with the sampler fused in"),
     ("serve", "slprnet.cli.serve", "run the HTTP + gRPC pose service"),
     ("demo", "slprnet.cli.demo", "run the simulated UR5 bin-picking demo"),
     ("bench", "slprnet.cli.bench", "benchmark a running service"),
+    ("ros2", "slprnet.cli.ros2", "send a ROS 2 bag's depth frames to a running service, detections to a bag"),
 ]
 
 

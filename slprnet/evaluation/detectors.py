@@ -21,6 +21,7 @@ from slprnet.pipeline.estimator import (
     PostprocessConfig,
     Runner,
 )
+from slprnet.pipeline.loading import load_calibration
 from slprnet.pipeline.rotation_stage import STAGE_FILENAME, load_rotation_stage
 from slprnet.scenes.shard import Scene
 
@@ -37,6 +38,7 @@ def load_estimator(
     sampler: str | None = None,
     num_samples: int | None = None,
     rotation_stage: bool = True,
+    calibration: bool = True,
 ) -> PoseEstimator:
     """A :class:`PoseEstimator` for an ``.onnx`` model (onnxruntime) or a ``.pt`` checkpoint (torch).
 
@@ -60,7 +62,9 @@ def load_estimator(
             )
         from slprnet.pipeline.loading import build_estimator, load_model
 
-        loaded = load_model(path, intra_op_threads=threads, rotation_stage=rotation_stage)
+        loaded = load_model(
+            path, intra_op_threads=threads, rotation_stage=rotation_stage, calibration=calibration
+        )
         catalog = load_catalog()
         return build_estimator(
             loaded, [catalog.get(n) for n in loaded.info.class_names], config, workers=threads
@@ -87,6 +91,7 @@ def load_estimator(
     if rotation_stage and beside.is_file():
         # A checkpoint beside a rotation stage (the shipped slprnet.pt) is evaluated as the model it ships in.
         stage = load_rotation_stage(beside, info.class_names, threads)
+    scores = load_calibration(path, info.class_names) if calibration else None
     catalog = load_catalog()
     return PoseEstimator(
         runner,
@@ -95,6 +100,7 @@ def load_estimator(
         config,
         workers=threads,
         rotation_stage=stage,
+        calibration=scores,
     )
 
 

@@ -58,6 +58,19 @@ def markdown_summary(report: dict[str, Any]) -> str:
         "| instances | " + " | ".join(str(c) for c in occ["histogram"]["counts"]) + " |",
         "",
     ]
+    sc = report.get("scores")
+    if sc and sc["detections"]:
+        at = sc["precision_at"]
+        lines += [
+            f"Scores: {sc['detections']} detections over {sc['frames']} frames "
+            f"({sc['frames_with_distractors']} with distractors); false detections per frame "
+            f"{sc['false_per_frame']}, on distractors {sc['false_on_distractors_per_frame']}.",
+            "",
+            "| score >= | detections | precision |",
+            "|---|---|---|",
+            *(f"| {t} | {v['detections']} | {fmt(v['precision'])} |" for t, v in at.items()),
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -85,7 +98,8 @@ def plot_curves(report: dict[str, Any], path: Path) -> None:
 
 
 def write_report(report: dict[str, Any], out_dir: str | os.PathLike[str], plots: bool = True) -> Path:
-    """Write ``report.json``, ``report.md`` and ``pr_curves.png`` under ``out_dir``; returns the JSON path."""
+    """Write ``report.json``, ``report.md``, ``pr_curves.png`` and ``calibration.png`` under ``out_dir``;
+    returns the JSON path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     public = {k: v for k, v in report.items() if not k.startswith("_")}
@@ -93,4 +107,8 @@ def write_report(report: dict[str, Any], out_dir: str | os.PathLike[str], plots:
     _write_text_atomic(out / "report.md", markdown_summary(report))
     if plots and report.get("_curves"):
         plot_curves(report, out / "pr_curves.png")
+    if plots and report.get("scores", {}).get("detections"):
+        from slprnet.evaluation.scores import plot_calibration
+
+        plot_calibration(report["scores"], f"{report['method']}: score calibration", out / "calibration.png")
     return out / "report.json"

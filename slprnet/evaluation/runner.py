@@ -14,7 +14,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from slprnet.evaluation.add import add_distance, adds_distance
-from slprnet.evaluation.sileane_ap import SceneMatch, average_precision, match_scene
+from slprnet.evaluation.scores import ScoredDetections, distractor_fraction, outcomes_in_input_order
+from slprnet.evaluation.sileane_ap import FP, SceneMatch, average_precision, match_scene
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
 from slprnet.scenes.shard import Dataset, Scene
@@ -121,6 +122,7 @@ def evaluate(
     occlusions: list[float] = []
     n = len(dataset) if limit is None else min(limit, len(dataset))
     per_scene: list[list[Detection]] = []
+    scored = ScoredDetections.empty()
     for index in range(n):
         scene = dataset[index]
         start = time.perf_counter()
@@ -128,6 +130,9 @@ def evaluate(
         seconds.append(time.perf_counter() - start)
         per_scene.append(detections)
         occlusions.extend(float(o) for o in scene.inst_occlusion)
+        has_distractors = bool(np.any(scene.instance_image <= -2))
+        scored.frames += 1
+        scored.frames_with_distractors += int(has_distractors)
         for class_index, name in enumerate(names, start=1):
             sel = scene.inst_class == class_index
             dets = [d for d in detections if d.class_name == name]
@@ -137,20 +142,28 @@ def evaluate(
             tally = tallies[name]
             tally.scenes += int(np.any(sel))
             gt_R, gt_t, gt_occ = scene.inst_R[sel], scene.inst_t[sel], scene.inst_occlusion[sel]
-            tally.matches.append(
-                match_scene(
-                    np.stack([d.R for d in dets]) if dets else np.zeros((0, 3, 3)),
-                    np.stack([d.t for d in dets]) if dets else np.zeros((0, 3)),
-                    np.array([d.score for d in dets], dtype=np.float64),
-                    gt_R,
-                    gt_t,
-                    gt_occ,
-                    obj.Lambda,
-                    obj.symmetry,
-                    THRESHOLD_FACTOR * obj.diameter_m,
-                    MAX_OCCLUSION,
-                )
+            match = match_scene(
+                np.stack([d.R for d in dets]) if dets else np.zeros((0, 3, 3)),
+                np.stack([d.t for d in dets]) if dets else np.zeros((0, 3)),
+                np.array([d.score for d in dets], dtype=np.float64),
+                gt_R,
+                gt_t,
+                gt_occ,
+                obj.Lambda,
+                obj.symmetry,
+                THRESHOLD_FACTOR * obj.diameter_m,
+                MAX_OCCLUSION,
             )
+            tally.matches.append(match)
+            outcome = outcomes_in_input_order(match)
+            false = outcome == FP
+            on_distractor = np.zeros(len(dets), dtype=bool)
+            if false.any() and has_distractors:
+                share = distractor_fraction(
+                    scene, np.stack([d.t for d in dets])[false], np.full(int(false.sum()), obj.diameter_m / 2)
+                )
+                on_distractor[false] = share > 0.5
+            scored.add(name, [d.score for d in dets], outcome.tolist(), on_distractor.tolist())
             a, s, k = _add_metrics(obj, dets, gt_R, gt_t, gt_occ <= MAX_OCCLUSION)
             tally.add_ok += a
             tally.adds_ok += s
@@ -199,6 +212,8 @@ def evaluate(
             "histogram": {"edges": [round(e, 2) for e in edges.tolist()], "counts": hist.tolist()},
             "instances": int(occ.size),
         },
+        "scores": scored.summary(),
         "_curves": curves,
+        "_scored": scored,
         "_detections": per_scene,
     }

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding, depth_to_points
+from slprnet.pipeline.calibration import ScoreCalibration
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.model_info import ModelInfo
@@ -131,6 +132,8 @@ class PoseEstimator:
             or a box (see :func:`~slprnet.pipeline.preprocess.validate_roi`).
         rotation_stage: the model's second stage (:class:`~slprnet.pipeline.rotation_stage.RotationStage`),
             whose hypotheses the pose search starts from; None searches from uniform starts only.
+        calibration: the model's score calibration (:mod:`~slprnet.pipeline.calibration`): searched
+            instances are scored by the probability that their pose is right; None keeps the search's fit.
 
     Raises:
         ValueError: an object of a model class is missing.
@@ -145,9 +148,11 @@ class PoseEstimator:
         workers: int = 0,
         default_roi: Any = "model",
         rotation_stage: RotationStage | None = None,
+        calibration: ScoreCalibration | None = None,
     ) -> None:
         self.runner = runner
         self.rotation_stage = rotation_stage
+        self.calibration = calibration
         self.model_info = model_info
         if isinstance(default_roi, str):
             if default_roi != "model":
@@ -189,8 +194,10 @@ class PoseEstimator:
             )
         self.surfaces = SurfaceCache(self.config.icp.model_points, seed=0)
         self.workers = WorkerPool(workers)
+        if calibration is not None:
+            calibration.check_classes(model_info.class_names)
         self.search = PoseSearch(
-            self.classes, self.objects, self.config, self.surfaces, self.workers, rotation_stage
+            self.classes, self.objects, self.config, self.surfaces, self.workers, rotation_stage, calibration
         )
 
     @property

@@ -1,7 +1,9 @@
-"""One model from its path: the first stage's ONNX graph and, beside it, the rotation stage.
+"""One model from its path: the first stage's ONNX graph and, beside it, the rotation stage and the score
+calibration.
 
 A model is a folder's ``slprnet.onnx`` (or any ``.onnx`` first stage) plus, when present,
-``slprnet_rotation.onnx`` in the same folder (:data:`~slprnet.pipeline.rotation_stage.STAGE_FILENAME`);
+``slprnet_rotation.onnx`` in the same folder (:data:`~slprnet.pipeline.rotation_stage.STAGE_FILENAME`) and
+``slprnet_calibration.json`` (:data:`~slprnet.pipeline.calibration.CALIBRATION_FILENAME`);
 the service, the evaluation and the benchmarks all build their estimator here, so they see the same model.
 """
 
@@ -12,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from slprnet.pipeline.calibration import CALIBRATION_FILENAME, ScoreCalibration
 from slprnet.pipeline.config import PostprocessConfig
 from slprnet.pipeline.estimator import PoseEstimator
 from slprnet.pipeline.model_info import ModelInfo
@@ -24,32 +27,58 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class LoadedModel:
-    """The two stages of one model: ``runner`` and ``info`` of the first, ``rotation_stage`` or None."""
+    """The two stages of one model: ``runner`` and ``info`` of the first, ``rotation_stage`` or None, and
+    the score ``calibration`` or None."""
 
     path: Path
     runner: OnnxRunner
     info: ModelInfo
     rotation_stage: RotationStage | None
+    calibration: ScoreCalibration | None = None
 
     @property
     def rotation_stage_path(self) -> Path | None:
         return self.path.parent / STAGE_FILENAME if self.rotation_stage is not None else None
 
 
+def load_calibration(model_path: str | Path, class_names: Sequence[str]) -> ScoreCalibration | None:
+    """The score calibration beside the model at ``model_path``, or None when there is none.
+
+    Raises:
+        ModelLoadError: the file is unreadable, not a calibration, or lacks one of ``class_names``.
+    """
+    path = Path(model_path).parent / CALIBRATION_FILENAME
+    if not path.is_file():
+        return None
+    try:
+        calibration = ScoreCalibration.load(path)
+        calibration.check_classes(class_names)
+    except (OSError, ValueError) as exc:
+        raise ModelLoadError(f"score calibration {path}: {exc}") from None
+    return calibration
+
+
 def load_model(
-    path: str | Path, intra_op_threads: int = 1, inter_op_threads: int = 1, rotation_stage: bool = True
+    path: str | Path,
+    intra_op_threads: int = 1,
+    inter_op_threads: int = 1,
+    rotation_stage: bool = True,
+    calibration: bool = True,
 ) -> LoadedModel:
-    """The model at ``path`` (the first stage's ``.onnx``) and its rotation stage when one lies beside it.
+    """The model at ``path`` (the first stage's ``.onnx``) with its rotation stage and score calibration
+    when they lie beside it.
 
     Args:
         path: the first stage's graph.
         intra_op_threads, inter_op_threads: onnxruntime threads of the first stage (the rotation stage's
             batches are small: it takes ``intra_op_threads`` too).
         rotation_stage: load the rotation stage when present (False: the first stage alone).
+        calibration: load the score calibration when present (False: scores are the search's fits).
 
     Raises:
         FileNotFoundError: no such file.
-        ModelLoadError: either stage cannot be used (corrupt, wrong interface, other classes).
+        ModelLoadError: either stage or the calibration cannot be used (corrupt, wrong interface, other
+            classes).
     """
     model_path = Path(path)
     runner = OnnxRunner(model_path, intra_op_threads, inter_op_threads)
@@ -61,7 +90,8 @@ def load_model(
             stage = load_rotation_stage(stage_path, info.class_names, intra_op_threads)
         except ValueError as exc:
             raise ModelLoadError(f"rotation stage {stage_path}: {exc}") from None
-    return LoadedModel(model_path, runner, info, stage)
+    scores = load_calibration(model_path, info.class_names) if calibration else None
+    return LoadedModel(model_path, runner, info, stage, scores)
 
 
 def build_estimator(
@@ -80,4 +110,5 @@ def build_estimator(
         workers=workers,
         default_roi=default_roi,
         rotation_stage=model.rotation_stage,
+        calibration=model.calibration,
     )

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from slprnet.pipeline.calibration import ScoreCalibration
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline
 from slprnet.pipeline.depth_test import DepthSupport
@@ -59,6 +60,7 @@ class PoseSearch:
         surfaces: SurfaceCache,
         workers: WorkerPool,
         rotation_stage: RotationStage | None = None,
+        calibration: ScoreCalibration | None = None,
     ) -> None:
         self.classes = list(classes)
         self.class_index = {spec.name: spec.index for spec in self.classes}
@@ -67,6 +69,17 @@ class PoseSearch:
         self.surfaces = surfaces
         self.workers = workers
         self.rotation_stage = rotation_stage
+        self.calibration = calibration
+
+    def calibrated(self, inst: Instance) -> Instance:
+        """``inst`` scored by the calibration (the probability its pose is right), or as it is without one.
+
+        Only what leaves the search is calibrated: its own decisions (fallback, tracking, alternatives)
+        compare fits with fits.
+        """
+        if self.calibration is None:
+            return inst
+        return inst.replace(score=self.calibration.score(inst.class_name, inst.score))
 
     def hypotheses(
         self, instances: Sequence[Instance], alternatives: Sequence[tuple[int, ...]] | None
@@ -366,7 +379,8 @@ class PoseSearch:
                 wave = jobs[start : start + min(self.workers.workers, missing)]
                 run(wave)
                 start += len(wave)
-                missing = count - sum(inst.score >= threshold for inst in distinct([f for _, f in done]))
+                kept = distinct([self.calibrated(f) for _, f in done])
+                missing = count - sum(inst.score >= threshold for inst in kept)
         priors = [
             PosePrior(
                 found.class_name,
@@ -380,4 +394,4 @@ class PoseSearch:
             )
             for detected, found in done
         ]
-        return distinct([found for _, found in done]), priors
+        return distinct([self.calibrated(found) for _, found in done]), priors

@@ -12,14 +12,18 @@ One scene, given its seed (``scene_seed(seed, index)``, so a scene does not depe
 2. the physics drop (:mod:`slprnet.scenes.physics`), which may reject a few instances that escape;
 3. the noise-free render of depth and instance labels from the camera straight above the bin;
 4. occlusion per instance, ``1 - visible pixels / pixels rendered alone``;
-5. optional sensor noise (:mod:`slprnet.scenes.noise`), quantisation to ``depth_scale``;
+5. optional sensor noise and real sensors' artefacts (:mod:`slprnet.scenes.noise`), quantisation to
+   ``depth_scale``;
 6. back-projection of the stored depth, resampling to ``n_points`` and labels (:mod:`slprnet.scenes.labels`).
 
-Physics, noise and resampling draw from independent streams of the scene seed, so switching noise on
-or off, or changing ``n_points``, leaves the poses of a scene unchanged.
+Optional distractors (:mod:`slprnet.scenes.distractors`) are dropped with the parts and labelled
+background. Physics, noise, resampling and distractors draw from independent streams of the scene seed,
+so switching noise on or off, or changing ``n_points``, leaves the poses of a scene unchanged, and a
+configuration without distractors makes the same scenes as before they existed.
 
 Presets: ``easy`` (5-15 parts in the paper's 60 x 60 x 30 cm bin, no noise) and ``hard``, the project's
 standard test split (20-45 parts in a bin shrunk until they pile up in several layers, sensor noise on),
+and ``cell``, a real cell's frame: ``hard`` with distractors and a structured-light sensor's artefacts;
 see :func:`apply_preset`.
 """
 
@@ -41,11 +45,12 @@ from slprnet.geometry.camera import CameraIntrinsics, depth_to_metres
 from slprnet.geometry.transforms import invert_transform
 from slprnet.scenes.camera import KINECT_V2_DEPTH, look_down_pose
 from slprnet.scenes.container import BinSpec
+from slprnet.scenes.distractors import DistractorConfig, draw_distractors
 from slprnet.scenes.labels import label_cloud
 from slprnet.scenes.noise import NoiseConfig, apply_depth_noise
 from slprnet.scenes.physics import PhysicsConfig, PhysicsWorld, check_objects_fit
 from slprnet.scenes.render import DepthRenderer
-from slprnet.scenes.scene_object import SceneObject
+from slprnet.scenes.scene_object import SceneObject, load_scene_objects
 from slprnet.scenes.shard import MAX_SCENES, SceneWriter, scene_seed, split_seed, write_scene_file
 
 __all__ = [
@@ -58,7 +63,14 @@ __all__ = [
 ]
 
 MODES = ("single", "mixed")
-PRESETS = ("easy", "hard")
+PRESETS = ("easy", "hard", "cell")
+# The structured-light sensor of the ``cell`` preset: a 5 cm projector baseline (RealSense D4xx class),
+# 1/10-pixel disparity steps, mixed returns on a third of the outline pixels, 3 % of object pixels lost
+# in dark or shiny patches.
+CELL_NOISE = NoiseConfig(shadow_baseline_m=0.05, flying_pixels=0.3, hole_fraction=0.03, disparity_step_px=0.1)
+# How far distractors may stick out above the rim (bounds the renderer's cast region): the largest
+# procedural clutter's diagonal.
+DISTRACTOR_REACH_M = 0.2
 MAX_DEPTH_UNITS = np.iinfo(np.uint16).max
 
 
@@ -78,6 +90,7 @@ class GeneratorConfig:
     physics: PhysicsConfig = dataclasses.field(default_factory=PhysicsConfig)
     max_classes_per_scene: int = 3
     preset: str | None = None
+    distractors: DistractorConfig | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -124,6 +137,7 @@ class GeneratorConfig:
             "physics": self.physics.to_dict(),
             "max_classes_per_scene": self.max_classes_per_scene,
             "preset": self.preset,
+            "distractors": None if self.distractors is None else self.distractors.to_dict(),
         }
 
     @classmethod
@@ -141,6 +155,9 @@ class GeneratorConfig:
             physics=PhysicsConfig.from_dict(data.get("physics", {})),
             max_classes_per_scene=int(data.get("max_classes_per_scene", 3)),
             preset=data.get("preset"),
+            distractors=None
+            if data.get("distractors") is None
+            else DistractorConfig.from_dict(data["distractors"]),
         )
 
 
@@ -182,6 +199,8 @@ def apply_preset(
       Siléane-like occlusion distribution (mean >= 0.3, a quarter of the instances above 0.5; measured
       0.44 / 45 % on mixed bins of all shipped objects); ``slprnet data inspect`` reports what a split
       reached.
+    - ``cell``: ``hard`` with 2-8 distractors per bin (:class:`DistractorConfig`) and a structured-light
+      sensor's artefacts (:data:`CELL_NOISE`): a real cell's frame.
     """
     over = dict(overrides or {})
     if preset == "easy":
@@ -192,7 +211,7 @@ def apply_preset(
             "camera_height_m": 1.1,
             "noise": None,
         }
-    elif preset == "hard":
+    elif preset in ("hard", "cell"):
         max_objects = int(over.get("max_objects", 45))
         bin_spec = over.get("bin") or hard_bin(objects, max_objects=max_objects)
         base = {
@@ -200,8 +219,10 @@ def apply_preset(
             "max_objects": 45,
             "bin": bin_spec,
             "camera_height_m": rim_view_height(bin_spec, over.get("intrinsics", KINECT_V2_DEPTH)),
-            "noise": NoiseConfig(),
+            "noise": NoiseConfig() if preset == "hard" else CELL_NOISE,
         }
+        if preset == "cell":
+            base["distractors"] = DistractorConfig()
     else:
         raise ValueError(f"preset must be one of {', '.join(PRESETS)}, got {preset!r}")
     base.update(over)
@@ -226,12 +247,20 @@ class SceneGenerator:
         self.T_world_camera = config.T_world_camera
         self.T_camera_world = invert_transform(self.T_world_camera)
         self.world = PhysicsWorld(config.physics)
+        names = {o.name for o in self.objects}
+        dcfg = config.distractors
+        self.catalog_distractors = (
+            []
+            if dcfg is None or dcfg.max_count == 0
+            else load_scene_objects([n for n in dcfg.catalog if n not in names])
+            if any(n not in names for n in dcfg.catalog)
+            else []
+        )
+        reach = max(o.diameter_m for o in self.objects)
+        if dcfg is not None and dcfg.max_count > 0:
+            reach = max([reach, DISTRACTOR_REACH_M, *(o.diameter_m for o in self.catalog_distractors)])
         self.renderer = DepthRenderer(
-            config.intrinsics,
-            self.T_world_camera,
-            config.bin,
-            max_part_diameter_m=max(o.diameter_m for o in self.objects),
-            nthreads=nthreads,
+            config.intrinsics, self.T_world_camera, config.bin, max_part_diameter_m=reach, nthreads=nthreads
         )
 
     def close(self) -> None:
@@ -250,25 +279,63 @@ class SceneGenerator:
         """Make scene ``index`` of a dataset with ``seed``; returns the shard arrays."""
         cfg = self.config
         s = scene_seed(seed, index)
-        rng_physics, rng_noise, rng_sample = (
-            np.random.default_rng(c) for c in np.random.SeedSequence(s).spawn(3)
+        # Children of a SeedSequence depend only on their index: the fourth stream (distractors) leaves
+        # the first three, and so every scene made without distractors, as they were.
+        rng_physics, rng_noise, rng_sample, rng_distract = (
+            np.random.default_rng(c) for c in np.random.SeedSequence(s).spawn(4)
         )
         wanted = self._classes(index, rng_physics)
-        drop = self.world.drop(self.objects, wanted, cfg.bin, rng_physics)
-        M = len(drop.object_index)
-        T_co = self.T_camera_world[None] @ drop.T_world_object
-        meshes = [(self.objects[k].vertices, self.objects[k].faces) for k in drop.object_index]
-        frame = self.renderer.render(meshes, T_co)
+        C = len(self.objects)
+        distractors = (
+            []
+            if cfg.distractors is None
+            else draw_distractors(cfg.distractors, rng_distract, self.catalog_distractors, self.objects)
+        )
+        everything = self.objects + distractors
+        if distractors:
+            # Among the later half of the drop, so that the clutter lies in view on the pile the way a
+            # cell's does, not buried under it.
+            order = list(wanted)
+            for j in range(len(distractors)):
+                order.insert(int(rng_distract.integers(len(order) // 2, len(order) + 1)), C + j)
+            wanted = np.asarray(order, dtype=np.int64)
+        drop = self.world.drop(everything, wanted, cfg.bin, rng_physics)
+        is_part = drop.object_index < C
+        part_index = drop.object_index[is_part]
+        M = len(part_index)
+        T_all = self.T_camera_world[None] @ drop.T_world_object
+        T_co = T_all[is_part]
+        meshes = [(self.objects[k].vertices, self.objects[k].faces) for k in part_index]
+        kept = drop.object_index[~is_part]
+        clutter = [(everything[k].vertices, everything[k].faces) for k in kept]
+        frame = self.renderer.render(
+            meshes + clutter,
+            np.concatenate([T_co, T_all[~is_part]]),
+            distractors=len(clutter),
+            shadow_baseline_m=0.0 if cfg.noise is None else cfg.noise.shadow_baseline_m,
+        )
         visible_px = np.bincount(frame.instance[frame.instance >= 0], minlength=M).astype(np.int32)
         total_px = self.renderer.alone_pixels(meshes, T_co)
         occlusion = np.ones(M, dtype=np.float64)
         seen = total_px > 0
         occlusion[seen] = np.clip(1.0 - visible_px[seen] / total_px[seen], 0.0, 1.0)
 
-        depth = frame.depth if cfg.noise is None else apply_depth_noise(frame.depth, rng_noise, cfg.noise)
+        if cfg.noise is None:
+            depth = frame.depth
+        elif not cfg.noise.artefacts:
+            depth = apply_depth_noise(frame.depth, rng_noise, cfg.noise)
+        else:
+            depth = apply_depth_noise(
+                frame.depth,
+                rng_noise,
+                cfg.noise,
+                shadow=frame.shadow,
+                surfaces=(frame.instance >= 0) | (frame.instance <= -2),
+                fx=cfg.intrinsics.fx,
+            )
         units = np.rint(depth.astype(np.float64) / cfg.depth_scale)
         depth_u16 = np.where((units > 0) & (units <= MAX_DEPTH_UNITS), units, 0).astype(np.uint16)
-        inst_class = (drop.object_index + 1).astype(np.int16)
+        inst_class = (part_index + 1).astype(np.int16)
         cloud = label_cloud(
             depth_to_metres(depth_u16, cfg.depth_scale),
             frame.instance,
@@ -280,16 +347,19 @@ class SceneGenerator:
         info = {
             "index": int(index),
             "seed": int(s),
-            "n_requested": len(wanted),
-            "n_rejected": len(drop.rejected_object_index),
-            "n_overflow": len(drop.overflow_object_index),
-            "rejected_class": (drop.rejected_object_index + 1).tolist(),
+            "n_requested": int(np.sum(wanted < C)),
+            "n_rejected": int(np.sum(drop.rejected_object_index < C)),
+            "n_overflow": int(np.sum(drop.overflow_object_index < C)),
+            "rejected_class": (drop.rejected_object_index[drop.rejected_object_index < C] + 1).tolist(),
             "physics_steps": int(drop.steps),
             "settled": bool(drop.settled),
             "max_penetration_m": round(drop.max_penetration_m, 6),
             "n_valid_pixels": int(cloud.n_valid_pixels),
             "resampled_with_replacement": bool(cloud.with_replacement),
         }
+        if cfg.distractors is not None:
+            # Distractor j of the instance image (-2 - j) is distractors[j] here.
+            info["distractors"] = [everything[k].name for k in kept]
         return {
             "points": cloud.points,
             "class_id": cloud.class_id,

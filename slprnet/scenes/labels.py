@@ -83,7 +83,8 @@ def label_cloud(
 
     Args:
         depth_m: ``(H, W)`` depth in metres, ``0`` = no data.
-        instance_image: ``(H, W)`` int instance seen by each pixel, ``-1`` = background.
+        instance_image: ``(H, W)`` int instance seen by each pixel, negative = background (``-1`` the bin,
+            ``-2 - j`` distractor ``j``).
         instance_class: ``(M,)`` class ``1..C`` of each instance.
         intrinsics: the camera.
         n_points: ``N``, the size of the output cloud.
@@ -109,7 +110,8 @@ def label_cloud(
         raise ValueError("the depth image has no valid pixel: nothing to sample")
     replace = n_valid < n_points
     pick = rng.choice(n_valid, size=n_points, replace=replace)
-    inst = inst_img.reshape(-1)[pixel_index[pick]].astype(np.int64)
+    # Distractors (-2 - j) are background to the network, like the bin.
+    inst = np.maximum(inst_img.reshape(-1)[pixel_index[pick]].astype(np.int64), -1)
     if inst.size and inst.max() >= len(cls):
         raise ValueError(
             f"instance_image refers to instance {inst.max()} but only {len(cls)} classes are given"

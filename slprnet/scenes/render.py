@@ -33,11 +33,15 @@ class RenderResult:
 
     Attributes:
         depth: ``(H, W)`` float32 depth (z) in metres, ``0`` where no surface is hit.
-        instance: ``(H, W)`` int32 index of the instance seen by each pixel, ``-1`` for bin / nothing.
+        instance: ``(H, W)`` int32 index of the instance seen by each pixel, ``-1`` for bin / nothing,
+            ``-2 - j`` for distractor ``j``.
+        shadow: ``(H, W)`` bool, hit pixels a projector offset by the baseline cannot light (all ``False``
+            without a baseline).
     """
 
     depth: npt.NDArray[np.float32]
     instance: npt.NDArray[np.int32]
+    shadow: npt.NDArray[np.bool_]
 
 
 def _o3d():  # type: ignore[no-untyped-def]
@@ -87,6 +91,7 @@ class DepthRenderer:
         self._v0 = int(np.clip(np.floor(uv[:, 1].min()), 0, H))
         self._v1 = int(np.clip(np.ceil(uv[:, 1].max()) + 1, 0, H))
         roi = self._dirs[self._v0 : self._v1, self._u0 : self._u1].reshape(-1, 3)
+        self._roi_dirs = roi
         self._roi_rays = self._rays(roi)
 
         bin_mesh = bin_spec.mesh()
@@ -102,17 +107,24 @@ class DepthRenderer:
         self,
         meshes: Sequence[tuple[npt.NDArray[np.float64], npt.NDArray[np.int32]]],
         T_camera_object: npt.ArrayLike,
+        distractors: int = 0,
+        shadow_baseline_m: float = 0.0,
     ) -> RenderResult:
         """Render the bin and the instances.
 
         Args:
-            meshes: per instance ``(vertices (V, 3), faces (F, 3))`` in the object frame.
-            T_camera_object: ``(M, 4, 4)`` instance poses.
+            meshes: per instance ``(vertices (V, 3), faces (F, 3))`` in the object frame; the last
+                ``distractors`` of them are distractors (labelled ``-2 - j``), the others parts ``0..M-1``.
+            T_camera_object: ``(M + D, 4, 4)`` poses.
+            distractors: ``D``.
+            shadow_baseline_m: a projector this far along the camera's +x; 0 = none (no shadow).
 
         Returns:
-            Depth and instance images (:class:`RenderResult`).
+            Depth, instance and shadow images (:class:`RenderResult`).
         """
         poses = self._check_poses(meshes, T_camera_object)
+        if not 0 <= distractors <= len(meshes):
+            raise ValueError(f"distractors must be in 0..{len(meshes)}, got {distractors}")
         o3d = self._o3d
         scene = o3d.t.geometry.RaycastingScene(nthreads=self.nthreads)
         scene.add_triangles(self._bin_vertices, self._bin_faces)  # geometry id 0
@@ -129,10 +141,34 @@ class DepthRenderer:
         shape = (self._v1 - self._v0, self._u1 - self._u0)
         valid = np.isfinite(t)
         depth[self._v0 : self._v1, self._u0 : self._u1] = np.where(valid, t, 0.0).reshape(shape)
-        # geometry id 0 is the bin, 1..M the instances; misses carry an invalid id and are masked out.
-        inst = np.where(valid & (gid >= 1) & (gid <= len(meshes)), gid - 1, -1)
+        # geometry id 0 is the bin, 1..M the parts, M+1..M+D the distractors; misses carry an invalid id.
+        parts = len(meshes) - distractors
+        inst = np.where(valid & (gid >= 1) & (gid <= parts), gid - 1, -1)
+        inst = np.where(valid & (gid > parts) & (gid <= len(meshes)), -1 - (gid - parts), inst)
         instance[self._v0 : self._v1, self._u0 : self._u1] = inst.reshape(shape)
-        return RenderResult(depth=depth, instance=instance)
+        shadow = np.zeros((H, W), dtype=bool)
+        if shadow_baseline_m > 0 and valid.any():
+            shadow[self._v0 : self._v1, self._u0 : self._u1] = self._shadow(
+                scene, t, valid, shadow_baseline_m
+            ).reshape(shape)
+        return RenderResult(depth=depth, instance=instance, shadow=shadow)
+
+    def _shadow(
+        self, scene: object, t: npt.NDArray[np.float32], valid: npt.NDArray[np.bool_], baseline_m: float
+    ) -> npt.NDArray[np.bool_]:
+        """``(R,)`` whether each cast ray's hit is hidden from a projector at ``(baseline_m, 0, 0)``."""
+        hits = self._roi_dirs[valid] * t[valid, None]
+        origin = np.array([baseline_m, 0.0, 0.0], dtype=np.float32)
+        to_hit = hits - origin
+        dist = np.linalg.norm(to_hit, axis=1)
+        rays = np.zeros((len(hits), 6), dtype=np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = to_hit / dist[:, None]
+        seen = scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=self.nthreads)["t_hit"].numpy()  # type: ignore[attr-defined]
+        out = np.zeros(len(t), dtype=bool)
+        # 1 mm of slack: the projector's ray meets the surface it lights at its own distance.
+        out[valid] = seen < dist - 1e-3
+        return out
 
     def alone_pixels(
         self,

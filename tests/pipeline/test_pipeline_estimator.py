@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from slprnet.geometry.camera import CameraIntrinsics
 from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
 from slprnet.geometry.symmetry import parse_symmetry
+from slprnet.pipeline.calibration import ClassCalibration, ScoreCalibration
 from slprnet.pipeline.estimator import (
     EstimateOptions,
     ModelInfo,
@@ -100,7 +101,16 @@ def scene(catalog):
     return frame, truth, info, {"bunny": bunny, "duck": duck}
 
 
-def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, rotation_stage=None, **config):
+def make(
+    scene,
+    rotation_off_deg=0.0,
+    mislabel=None,
+    hesitate=None,
+    workers=0,
+    rotation_stage=None,
+    calibration=None,
+    **config,
+):
     frame, truth, info, objects = scene
     runner = OracleRunner(
         frame.points,
@@ -112,7 +122,13 @@ def make(scene, rotation_off_deg=0.0, mislabel=None, hesitate=None, workers=0, r
         hesitate=hesitate,
     )
     estimator = PoseEstimator(
-        runner, info, objects, PostprocessConfig(**config), workers=workers, rotation_stage=rotation_stage
+        runner,
+        info,
+        objects,
+        PostprocessConfig(**config),
+        workers=workers,
+        rotation_stage=rotation_stage,
+        calibration=calibration,
     )
     return estimator, runner
 
@@ -665,3 +681,34 @@ def test_a_deadline_stops_the_estimate_before_its_next_step(scene, monkeypatch: 
     assert len(est.estimate(pts, deadline=Deadline.within(60.0)).instances) == 3
     with pytest.raises(ValueError, match="positive number of seconds"):
         Deadline.within(0.0)
+
+
+def test_a_calibrated_model_scores_what_leaves_the_search_and_thresholds_on_it(scene) -> None:
+    """With a score calibration every searched instance is scored by its class's curve of its fit; the
+    order is the fit's, ``min_score`` and ``stop_early`` compare calibrated scores, and the priors for the
+    next frame keep the fit (tracking compares fits with fits)."""
+    pts = scene[0].points
+    plain, _ = make(scene, workers=1)
+    fits = plain.estimate(pts)
+    # Curves that trust a bunny's fit less than a duck's.
+    curves = {"bunny": ClassCalibration(10.0, -10.0), "duck": ClassCalibration(10.0, -5.0)}
+    calibrated, _ = make(scene, workers=1, calibration=ScoreCalibration(curves))
+    result = calibrated.estimate(pts)
+    assert len(result.instances) == len(fits.instances) == 3
+    by_place = {tuple(np.round(i.t, 3)): i for i in fits.instances}
+    for inst in result.instances:
+        fit = by_place[tuple(np.round(inst.t, 3))]
+        assert inst.score == pytest.approx(curves[inst.class_name](fit.score))
+    assert [i.score for i in result.instances] == sorted((i.score for i in result.instances), reverse=True)
+    assert sorted(p.searched_score for p in result.priors) == pytest.approx(
+        sorted(i.score for i in fits.instances)
+    )
+    # Every part fits 0.8-0.95; calibrated, the bunnies score below 0.5 and the duck above 0.9: a 0.6 bar
+    # keeps the duck only.
+    assert all(i.score > 0.8 for i in fits.instances)
+    kept = calibrated.estimate(pts, EstimateOptions(min_score=0.6)).instances
+    assert [i.class_name for i in kept] == ["duck"]
+    picked = calibrated.estimate(pts, EstimateOptions(max_instances=2, min_score=0.6, stop_early=True))
+    assert [i.class_name for i in picked.instances] == ["duck"]
+    with pytest.raises(ValueError, match="no curve for the classes"):
+        make(scene, calibration=ScoreCalibration({"bunny": curves["bunny"]}))

@@ -247,7 +247,7 @@ class ClassInfo(_message.Message):
     def __init__(self, index: _Optional[int] = ..., name: _Optional[str] = ..., symmetry: _Optional[str] = ..., diameter_m: _Optional[float] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("name", "version", "units", "n_points", "k", "config_hash", "classes", "default_roi", "rotation_stage")
+    __slots__ = ("name", "version", "units", "n_points", "k", "config_hash", "classes", "default_roi", "rotation_stage", "score_calibrated")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     UNITS_FIELD_NUMBER: _ClassVar[int]
@@ -257,6 +257,7 @@ class ModelInfo(_message.Message):
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_ROI_FIELD_NUMBER: _ClassVar[int]
     ROTATION_STAGE_FIELD_NUMBER: _ClassVar[int]
+    SCORE_CALIBRATED_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     units: str
@@ -266,7 +267,8 @@ class ModelInfo(_message.Message):
     classes: _containers.RepeatedCompositeFieldContainer[ClassInfo]
     default_roi: Box
     rotation_stage: RotationStage
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., default_roi: _Optional[_Union[Box, _Mapping]] = ..., rotation_stage: _Optional[_Union[RotationStage, _Mapping]] = ...) -> None: ...
+    score_calibrated: bool
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., default_roi: _Optional[_Union[Box, _Mapping]] = ..., rotation_stage: _Optional[_Union[RotationStage, _Mapping]] = ..., score_calibrated: _Optional[bool] = ...) -> None: ...
 
 class RotationStage(_message.Message):
     __slots__ = ("version", "grid_size", "crop_points", "hypotheses")
