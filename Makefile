@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: install system-deps test test-fast lint typecheck demo container-test clean
+.PHONY: install system-deps browser test test-fast lint typecheck demo container-test clean
 
 system-deps:
 	@# open3d-cpu needs libusb at import time; the Debian package is the only system dependency.
@@ -20,6 +20,11 @@ $(STAMP): pyproject.toml clients/pyproject.toml | system-deps
 
 install: system-deps $(STAMP)
 
+# Headless Chromium for the viewer page's test (Debian's package); only the full suite needs it.
+browser:
+	@if ! command -v chromium >/dev/null; then \
+		apt-get update -qq && apt-get install -y -qq chromium; fi
+
 lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
@@ -28,7 +33,7 @@ typecheck: install
 	$(VENV)/bin/mypy slprnet service model_export clients/slprnet_client
 
 # The whole suite (CI's command), with the 25 slowest tests listed at the end.
-test: install lint typecheck
+test: install browser lint typecheck
 	$(VENV)/bin/python -m pytest -q -ra --durations=25
 
 # The tiers are markers (pyproject.toml, tests/conftest.py): no server, no pybullet, nothing slow.

@@ -35,9 +35,11 @@ import onnx
 import torch
 
 from model_export.metadata import build_metadata, model_info_from_checkpoint, set_metadata
-from model_export.model_card import build_card, card_path_for, json_safe
+from model_export.model_card import build_card, card_path_for, carried_section, json_safe
 from model_export.optimize import OptimizeReport, optimize_model
 from model_export.parity import OUTPUT_NAMES, ParityReport, ParityTolerance, check_parity, synthetic_clouds
+from slprnet.pipeline.calibration import CALIBRATION_FILENAME
+from slprnet.pipeline.calibration import card_section as calibration_section
 
 if TYPE_CHECKING:
     from slprnet.network.checkpoint import Checkpoint
@@ -318,6 +320,13 @@ def write_verified(
             parity=None if report is None else report.to_dict(),
             context=dict(card_context or {}),
         )
+        # A first stage re-exported beside an unchanged rotation stage keeps that stage's section.
+        carried = carried_section(card_target, target.parent)
+        if carried is not None:
+            card["rotation_stage"] = carried
+        calibration = target.parent / CALIBRATION_FILENAME
+        if calibration.is_file():
+            card["score_calibration"] = calibration_section(calibration)
         _write_bytes(
             tmp_card, (json.dumps(json_safe(card), indent=1, allow_nan=False) + "\n").encode("utf-8")
         )

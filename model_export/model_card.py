@@ -264,3 +264,23 @@ def read_card(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not isinstance(card, dict) or card.get("format") != FORMAT:
         raise ValueError(f"{path} is not an slprnet model card")
     return card
+
+
+def carried_section(card: str | os.PathLike[str], folder: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """The ``rotation_stage`` section of the model card at ``card`` when the stage file it describes lies
+    unchanged (same sha256) in ``folder``, for a first stage re-exported beside the same stage; None
+    otherwise. Its rotation error and evaluations are left out: they were measured behind the first
+    stage being replaced (:func:`refresh_card_section` measures them anew)."""
+    path = Path(card)
+    if not path.is_file():
+        return None
+    try:
+        section = json.loads(path.read_text()).get("rotation_stage")
+    except (OSError, ValueError, AttributeError):
+        return None
+    if not isinstance(section, dict) or "file" not in section:
+        return None
+    stage = Path(folder) / str(section["file"])
+    if not stage.is_file() or hashlib.sha256(stage.read_bytes()).hexdigest() != section.get("sha256"):
+        return None
+    return {**section, "rotation_error": None, "evaluations": []}

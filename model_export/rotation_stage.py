@@ -23,6 +23,7 @@ import torch
 
 from model_export.export import ExportError, quiet_onnx_export
 from model_export.metadata import get_metadata, set_metadata
+from model_export.model_card import carried_section
 from slprnet.pipeline.rotation_stage import INPUT_NAMES, OUTPUT_NAME, STAGE_FILENAME, OnnxRotationNetwork
 from slprnet.training.rotation_crops import CropSet
 from slprnet.training.rotation_loop import (
@@ -168,6 +169,34 @@ def export_rotation_stage(
         os.replace(tmp_card, card)
         record["card"] = str(card)
     return record
+
+
+def refresh_card_section(first_stage: str | os.PathLike[str], card_context: dict[str, Any]) -> dict[str, Any]:
+    """Write the stage's rotation error and the pipeline's evaluations (``card_context``: ``stage_report``,
+    ``eval_reports``) into the card of ``first_stage`` without re-exporting the stage: for a stage kept
+    behind a new first stage.
+
+    Raises:
+        FileNotFoundError: no card beside the first stage.
+        ValueError: the card has no section for the stage file beside it (or that file changed).
+    """
+    first = Path(first_stage)
+    card = first.with_name(f"{first.stem}.card.json")
+    if not card.is_file():
+        raise FileNotFoundError(f"no model card at {card}")
+    data = json.loads(card.read_text())
+    section = carried_section(card, first.parent)
+    if section is None:
+        raise ValueError(f"{card} has no rotation_stage section for an unchanged {STAGE_FILENAME} beside it")
+    section["rotation_error"] = card_context.get("stage_report")
+    section["evaluations"] = [
+        {k: report.get(k) for k in _EVAL_KEYS} for report in card_context.get("eval_reports", [])
+    ]
+    data["rotation_stage"] = section
+    tmp_card = card.with_name(card.name + ".partial")
+    tmp_card.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp_card, card)
+    return section
 
 
 # The parts of an evaluation report the card keeps per split.

@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from service.api import health, kserve, metrics, models, poses
+from service.api import health, kserve, metrics, models, poses, viewer
 from service.api.errors import PROBLEM_JSON, install_error_handlers
 from service.api.kserve import InferRequest
 from service.api.middleware import BodyLimitMiddleware, RequestContextMiddleware
@@ -52,7 +52,7 @@ def create_app(settings: Settings | None = None, engine: InferenceEngine | None 
     app.state.engine = engine
     app.state.metrics = engine.metrics if engine is not None else ServiceMetrics()
     install_error_handlers(app)
-    for module in (poses, models, health, kserve, metrics):
+    for module in (poses, models, health, kserve, metrics, viewer):
         app.include_router(module.router)
     # Starlette runs the middleware added last first: request ids exist before a body is refused.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)

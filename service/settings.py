@@ -78,6 +78,8 @@ class Settings(BaseSettings):
             <slprnet.pipeline.types.EstimateOptions.priors>`). For a fixed camera; a frame's ``track``
             option overrides it (off for a camera on the arm). A unary request tracks only when it names
             a ``track_id`` (``request_tracks``).
+        overlay_requests: answers to HTTP estimate requests the server keeps to draw on demand
+            (``GET /v1/requests/{id}/overlay.png``, :mod:`service.core.overlays`); 0 keeps none.
         request_tracks: track ids whose poses the server keeps for requests that name one (HTTP
             ``track_id``, gRPC ``EstimatePoses`` ``options.track_id``: a fixed camera sending one request per
             capture, tracked as a stream's frames are; :mod:`service.core.tracks`), the least recently
@@ -150,6 +152,7 @@ class Settings(BaseSettings):
     stream_frames_in_flight: int | None = Field(default=None, ge=1)
     stream_tracking: bool = True
     request_tracks: int = Field(default=64, ge=0, le=100_000)
+    overlay_requests: int = Field(default=16, ge=0, le=1024)
     request_track_ttl_s: float = Field(default=300.0, gt=0)
     log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"] = "INFO"
     access_log: bool = True

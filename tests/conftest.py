@@ -36,9 +36,11 @@ SERVER_FILES = frozenset(
         "service/test_service_http.py",
         "service/test_service_lifecycle.py",
         "service/test_service_limits.py",
+        "service/test_service_overlays.py",
         "service/test_service_processes.py",
         "service/test_service_schemathesis.py",
         "service/test_service_tls.py",
+        "service/test_service_viewer.py",
     }
 )
 
@@ -48,6 +50,7 @@ SIM_FILES = frozenset(
         "demo/test_demo_episode.py",
         "demo/test_demo_planning.py",
         "demo/test_demo_robot_stack.py",
+        "evaluation/test_evaluation_calibrate_cli.py",
         "evaluation/test_evaluation_sileane_export.py",
         "export/test_export_bad_input.py",
         "export/test_export_card_triton.py",

@@ -13,8 +13,18 @@
 #   rotation        the rotation stage on those crops: configs/rotation-stage.json (slprnet rotation train)
 #   export          the first stage again under this VERSION (same weights, parity-checked) and the rotation
 #                   stage beside it (parity-checked); both written only once their check passed
-#   eval            Siléane AP of the served pipeline on both test splits, the rotation-stage error per
-#                   class, and the card (model_export/artifacts/slprnet.card.json)
+#   eval            Siléane AP of the served pipeline on both test splits and the cell split, the
+#                   rotation-stage error per class, and the card (model_export/artifacts/slprnet.card.json)
+#
+# The real-cell steps (v0.8.0) fine-tune the first stage on bins with distractors and a structured-light
+# sensor's artefacts and fit the score calibration, keeping the rotation stage beside it:
+#   celldata        cell-preset bins (train 150 mixed + 150 single, val 30 mixed, test 30 mixed)
+#   finetune        the shipped first stage fine-tuned on the clean and cell training bins together
+#                   (configs/cell-finetune.json; FIRST becomes its last checkpoint)
+#   calibrate       the score calibration on the clean and cell validation bins (slprnet calibrate)
+#   STEPS="data celldata finetune export calibrate eval" bash benchmarks/model/ship_model.sh
+# Without a rotation-stage checkpoint ($STAGE_RUN) the stage already beside the model is kept: export and
+# eval then only measure it anew for the card (slprnet rotation card).
 #
 # The first stage from nothing (2 h 15 min more) takes the steps `pose join frozen` before `crops`:
 #   pose    the pose network behind random sampling, on clouds cropped to the bin's cavity: configs/shipped-v5-pose.json
@@ -42,6 +52,10 @@ ART=model_export/artifacts
 # The first stage's weights: the shipped ones unless the recipe trains them (FIRST=$RUN/checkpoints/last.pt).
 FIRST=${FIRST:-$ART/slprnet.pt}
 STAGE_RUN=${STAGE_RUN:-runs/rotation/stage}
+CELL_RUN=${CELL_RUN:-runs/cell-finetune}
+# The training bins the card describes: data/train, or the merge of clean and cell bins once fine-tuned.
+TRAIN_DATA=${TRAIN_DATA:-data/train}
+CELL_CONFIG=${CELL_CONFIG:-configs/cell-finetune.json}
 STAGE_CONFIG=${STAGE_CONFIG:-configs/rotation-stage.json}
 CROPS=${CROPS:-runs/rotation}
 # The first stage's graph the crops are cut with: the shipped one, or the one this recipe trained.
@@ -73,6 +87,14 @@ if has data; then
   gen --out data/test_mixed --scenes 30 --mode mixed --split test
 fi
 
+if has celldata; then
+  cell() { "$SLPRNET" data generate --objects "$OBJECTS" --preset cell --seed 1 --workers 2 --no-progress "$@"; }
+  cell --out data/cell_train_mixed --scenes 150 --mode mixed --split train
+  cell --out data/cell_train_single --scenes 150 --mode single --split train
+  cell --out data/cell_val_mixed --scenes 30 --mode mixed --split val
+  cell --out data/cell_test_mixed --scenes 30 --mode mixed --split test
+fi
+
 if has pose; then
   train "$POSE_RUN" --config "$POSE_CONFIG"
 fi
@@ -93,6 +115,23 @@ if has frozen && [[ "$FIRST" == "$ART/slprnet.pt" ]]; then
   FIRST_ONNX="$RUN/slprnet.onnx"
   "$SLPRNET" export --checkpoint "$FIRST" --out "$FIRST_ONNX" --version "$VERSION" \
     --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL"
+fi
+
+if has finetune; then
+  if [[ ! -f data/train_all/manifest.json ]]; then
+    "$SLPRNET" data merge data/train_single data/train_mixed data/cell_train_single data/cell_train_mixed \
+      --out data/train_all
+  fi
+  resume=(--init "$FIRST")
+  if [[ -n "${RESUME:-}" ]]; then resume=(--resume); fi
+  mkdir -p "$(dirname "$CELL_RUN")"
+  "$SLPRNET" train --data data/train_all --val-data data/cell_val_mixed --out "$CELL_RUN" --config "$CELL_CONFIG" \
+    --threads 2 --no-progress --json "${resume[@]}" > "$CELL_RUN.summary.json"
+fi
+if [[ -f "$CELL_RUN/checkpoints/last.pt" ]] && { has finetune || [[ -n "${CELL:-}" ]]; }; then
+  RUN=$CELL_RUN
+  FIRST="$CELL_RUN/checkpoints/last.pt"
+  TRAIN_DATA=data/train_all
 fi
 
 if has crops; then
@@ -118,16 +157,26 @@ if has export; then
   STAGING=runs/export-staging
   rm -rf "$STAGING" && mkdir -p "$STAGING"
   "$SLPRNET" export --checkpoint "$FIRST" --out "$STAGING/slprnet.onnx" --version "$VERSION" \
-    --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL" \
+    --check-data data/test_single --train-data "$TRAIN_DATA" --threads 2 --overwrite --rtol "$RTOL" \
     --weights-out "$STAGING/slprnet.pt"
-  "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$STAGING/slprnet.onnx" \
-    --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite > "$STAGING/rotation_export.json"
-  cp "$STAGING/slprnet.onnx" "$STAGING/slprnet_rotation.onnx" "$STAGING/slprnet.pt" "$ART/"
+  if [[ -f "$STAGE_RUN/checkpoints/last.pt" ]]; then
+    "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$STAGING/slprnet.onnx" \
+      --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite > "$STAGING/rotation_export.json"
+    cp "$STAGING/slprnet_rotation.onnx" "$ART/"
+  fi
+  # The model's calibration was fitted behind the first stage being replaced: it goes with it.
+  rm -f "$ART/slprnet_calibration.json"
+  cp "$STAGING/slprnet.onnx" "$STAGING/slprnet.pt" "$ART/"
+fi
+
+if has calibrate; then
+  "$SLPRNET" calibrate --model "$ART/slprnet.onnx" --data data/val_mixed --data data/cell_val_mixed \
+    --out "$ART/slprnet_calibration.json" --overwrite --threads 2 --json > "$REPORTS/calibration.json"
 fi
 
 if has eval; then
   # Every bin of each split (50 single-class, 30 mixed) unless LIMIT says fewer.
-  for split in test_single test_mixed; do
+  for split in test_single test_mixed cell_test_mixed; do
     "$SLPRNET" eval --model "$ART/slprnet.onnx" --data "data/$split" --out "$REPORTS/slprnet_$split" \
       --threads 2 --limit "${LIMIT:-50}"
   done
@@ -142,12 +191,17 @@ if has eval; then
   summary=()
   if [[ -f "$RUN.summary.json" && "$FIRST" == "$RUN/checkpoints/last.pt" ]]; then summary=(--train-summary "$RUN.summary.json"); fi
   "$SLPRNET" export --checkpoint "$FIRST" --out "$ART/slprnet.onnx" --version "$VERSION" \
-    --check-data data/test_single --train-data data/train --threads 2 --overwrite --rtol "$RTOL" \
+    --check-data data/test_single --train-data "$TRAIN_DATA" --threads 2 --overwrite --rtol "$RTOL" \
     --eval-report "$REPORTS/slprnet_test_single/report.json" "${summary[@]}" --weights-out "$ART/slprnet.pt"
-  "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$ART/slprnet.onnx" \
-    --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite \
-    --train-summary "$STAGE_RUN.summary.json" --crops-summary "$CROPS/crops_train.json" \
-    --stage-report "$REPORTS/rotation_stage/report.json" \
-    --eval-report "$REPORTS/slprnet_test_single/report.json" --eval-report "$REPORTS/slprnet_test_mixed/report.json" \
-    > /dev/null
+  evals=(--eval-report "$REPORTS/slprnet_test_single/report.json" --eval-report "$REPORTS/slprnet_test_mixed/report.json"
+    --eval-report "$REPORTS/slprnet_cell_test_mixed/report.json")
+  if [[ -f "$STAGE_RUN/checkpoints/last.pt" ]]; then
+    "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$ART/slprnet.onnx" \
+      --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite \
+      --train-summary "$STAGE_RUN.summary.json" --crops-summary "$CROPS/crops_train.json" \
+      --stage-report "$REPORTS/rotation_stage/report.json" "${evals[@]}" > /dev/null
+  else
+    "$SLPRNET" rotation card --model "$ART/slprnet.onnx" --stage-report "$REPORTS/rotation_stage/report.json" \
+      "${evals[@]}" > /dev/null
+  fi
 fi

@@ -202,6 +202,11 @@ class GrpcTransport:
     async def estimate(self, p: Prepared, timeout: float | None) -> PoseResult:
         return PoseResult.from_proto(await self._call(self.stub.EstimatePoses, request(p), timeout))
 
+    async def overlay(self, request_id: str, timeout: float | None) -> bytes:
+        raise ValueError(
+            "answers are drawn over HTTP only (GET /v1/requests/{id}/overlay.png): open an http:// client"
+        )
+
     async def model_info(self, timeout: float | None) -> ModelInfo:
         return ModelInfo.from_proto(
             await self._call(self.stub.GetModelInfo, pb.GetModelInfoRequest(), timeout)

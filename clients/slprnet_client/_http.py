@@ -15,6 +15,7 @@ import math
 import ssl
 import time
 from typing import Any
+from urllib.parse import quote
 
 import httpx
 
@@ -184,6 +185,10 @@ class HttpTransport:
 
     async def model_info(self, timeout: float | None) -> ModelInfo:
         return ModelInfo.from_json((await self._send({"method": "GET", "url": "/v1/models"}, timeout)).json())
+
+    async def overlay(self, request_id: str, timeout: float | None) -> bytes:
+        url = f"/v1/requests/{quote(request_id, safe='')}/overlay.png"
+        return (await self._send({"method": "GET", "url": url}, timeout)).content
 
     async def health(self, timeout: float | None) -> Health:
         try:

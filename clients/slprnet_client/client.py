@@ -40,6 +40,7 @@ from collections.abc import (
     Mapping,
     Sequence,
 )
+from pathlib import Path
 from typing import Any, Concatenate, ParamSpec, TypeVar
 
 from slprnet_client._common import (
@@ -190,6 +191,27 @@ class AsyncPoseClient(_ClientBase):
     async def model_info(self, timeout: float | None = None) -> ModelInfo:
         """The served model: classes, symmetries, diameters, N, K, version."""
         return await self._t.model_info(timeout)
+
+    async def overlay(self, result: PoseResult | str, timeout: float | None = None) -> bytes:
+        """A PNG of one of the server's recent answers (a result, or its ``request_id``) drawn over its
+        frame: each detection's outline, axes, class and score. HTTP only.
+
+        Raises:
+            ValueError: a gRPC client (the picture is served over HTTP).
+            PoseServiceError: the server no longer keeps that answer (404: it keeps its last
+                ``SLPRNET_OVERLAY_REQUESTS``).
+        """
+        request_id = result if isinstance(result, str) else result.request_id
+        return await self._t.overlay(request_id, timeout)
+
+    async def save_overlay(
+        self, result: PoseResult | str, path: str | os.PathLike[str], timeout: float | None = None
+    ) -> Path:
+        """:meth:`overlay` written to ``path`` (a PNG file); returns the path."""
+        data = await self.overlay(result, timeout)
+        target = Path(path)
+        target.write_bytes(data)
+        return target
 
     async def health(self, timeout: float | None = None) -> Health:
         """Liveness and readiness; never raises (an unreachable server is ``live=False``)."""
@@ -390,6 +412,8 @@ class PoseClient(_ClientBase):
     estimate = _blocking(AsyncPoseClient.estimate)
     estimate_depth = _blocking(AsyncPoseClient.estimate_depth)
     model_info = _blocking(AsyncPoseClient.model_info)
+    overlay = _blocking(AsyncPoseClient.overlay)
+    save_overlay = _blocking(AsyncPoseClient.save_overlay)
     health = _blocking(AsyncPoseClient.health)
     wait_ready = _blocking(AsyncPoseClient.wait_ready)
 

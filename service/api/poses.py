@@ -11,7 +11,8 @@ import time
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Query, Request, Response
+from fastapi import Path as PathParam
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
@@ -30,7 +31,7 @@ from service.api.errors import problem_responses, request_id_of
 from service.api.schemas import PointsBody, PoseResponse
 from service.core import decoding
 from service.core.engine import InferenceEngine, Intrinsics, depth_encoding
-from service.core.errors import BadRequest, InvalidInput, ServiceError, UnsupportedMediaType
+from service.core.errors import BadRequest, InvalidInput, NotFound, ServiceError, UnsupportedMediaType
 from service.settings import Settings
 from slprnet.pipeline.estimator import EstimateOptions
 
@@ -205,7 +206,9 @@ async def estimate_poses(
     result = await engine.estimate_cloud_async(
         points, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout
     )
-    return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")
+    request_id = request_id_of(request) or ""
+    engine.recent.keep_cloud(request_id, points, result)
+    return PoseResponse.from_result(result, engine.model_info, request_id)
 
 
 def _field(name: str, query: float | None, fields: dict[str, str]) -> float | None:
@@ -327,4 +330,56 @@ async def estimate_poses_depth(
     result = await engine.estimate_depth_async(
         depth, k, encoding, options, decode_ms=decode_ms, track_id=track_id, timeout_s=timeout
     )
-    return PoseResponse.from_result(result, engine.model_info, request_id_of(request) or "")
+    request_id = request_id_of(request) or ""
+    engine.recent.keep_depth(request_id, depth, k.camera(depth), encoding, result)
+    return PoseResponse.from_result(result, engine.model_info, request_id)
+
+
+REQUEST_ID = PathParam(pattern=r"^[A-Za-z0-9._:\-]{1,128}$", description="the answer's X-Request-ID")
+
+
+def _not_kept(request_id: str, engine: InferenceEngine) -> NotFound:
+    return NotFound(
+        f"no recent answer {request_id!r}: the server keeps its last {engine.recent.capacity} "
+        "(SLPRNET_OVERLAY_REQUESTS)"
+    )
+
+
+@router.get(
+    "/v1/requests/{request_id}",
+    response_model=PoseResponse,
+    responses=problem_responses(401, 404, 422),
+    summary="A recent answer, again",
+    description="One of the server's last answers (SLPRNET_OVERLAY_REQUESTS) to POST /v1/poses or "
+    "/v1/poses/depth, by its X-Request-ID: what the viewer (GET /viewer) shows beside its picture.",
+)
+async def recent_answer(
+    request_id: Annotated[str, REQUEST_ID],
+    engine: Annotated[InferenceEngine, Depends(get_engine)],
+) -> PoseResponse:
+    result = engine.recent.result(request_id)
+    if result is None:
+        raise _not_kept(request_id, engine)
+    return PoseResponse.from_result(result, engine.model_info, request_id)
+
+
+@router.get(
+    "/v1/requests/{request_id}/overlay.png",
+    response_class=Response,
+    responses={
+        200: {"content": {"image/png": {}}, "description": "the answer drawn over its frame"},
+        **problem_responses(401, 404, 422),
+    },
+    summary="A picture of a recent answer",
+    description="The depth frame of one of the server's last answers (SLPRNET_OVERLAY_REQUESTS, 16) to "
+    "POST /v1/poses or /v1/poses/depth, named by its X-Request-ID, with each detection's outline, axes, "
+    "class and score; a cloud is drawn through a pinhole view that frames it.",
+)
+async def request_overlay(
+    request_id: Annotated[str, REQUEST_ID],
+    engine: Annotated[InferenceEngine, Depends(get_engine)],
+) -> Response:
+    png = await run_in_threadpool(engine.recent.overlay, request_id)
+    if png is None:
+        raise _not_kept(request_id, engine)
+    return Response(png, media_type="image/png")

@@ -42,6 +42,7 @@ from service.core.metrics import ServiceMetrics
 from service.core.model import ModelUnavailable as ModelUnavailable  # re-exported, as is warmup_cloud
 from service.core.model import build_estimator, warm_up_estimator
 from service.core.model import warmup_cloud as warmup_cloud
+from service.core.overlays import RecentAnswers
 from service.core.tracks import TrackStore, check_track_id
 from service.settings import Settings
 from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding
@@ -138,6 +139,7 @@ class InferenceEngine:
         # Called (from any thread) when the engine can no longer serve: the runner stops the server.
         self.on_fatal: Callable[[], None] | None = None
         self.tracks = TrackStore(settings.request_tracks, settings.request_track_ttl_s)
+        self.recent = RecentAnswers(settings.overlay_requests, self.estimator.objects)
         info = self.model_info
         self.metrics.model_info.labels(
             name=info.name, version=info.version, n_points=str(info.n_points), k=str(info.k)

@@ -11,6 +11,7 @@ a model, ``MODEL_DIR/slprnet_calibration.json``); nothing is written when the fi
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
@@ -35,6 +36,12 @@ def register(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="the first N scenes of each dataset")
     parser.add_argument("--threads", type=int, default=2, help="inference threads")
     parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    parser.add_argument(
+        "--card",
+        type=Path,
+        default=None,
+        help="the model card to record the calibration in (its score_calibration section)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(handler=run)
 
@@ -123,7 +130,22 @@ def run(args: argparse.Namespace) -> int:
         "precision_at_fit": at_fit,
         "precision_at_calibrated": at_calibrated,
     }
+    if args.card is not None and not args.card.is_file():
+        raise CliError(f"no model card at {args.card}")
+    calibration = dataclasses.replace(
+        calibration,
+        fitted_on={
+            **calibration.fitted_on,
+            "detections": len(fits),
+            "precision_at_fit": at_fit,
+            "precision_at_calibrated": at_calibrated,
+        },
+    )
     calibration.save(args.out)
+    if args.card is not None:
+        from slprnet.pipeline.calibration import record_in_card
+
+        record_in_card(args.card, args.out)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -7,7 +7,7 @@ import json
 import shlex
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from slprnet.cli.errors import CliError
 
@@ -76,6 +76,12 @@ def register(parser: argparse.ArgumentParser) -> None:
         help="also write REPORT/sileane/ (gt + results, Siléane layout)",
     )
     parser.add_argument("--no-plots", action="store_true", help="skip the precision-recall PNG")
+    parser.add_argument(
+        "--overlays",
+        type=int,
+        default=3,
+        help="pictures of the first N bins' answers (REPORT/overlays/, each detection over the depth; 3)",
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
     parser.set_defaults(handler=run)
 
@@ -129,6 +135,30 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
     return baselines.make_detector(args.method, icp=not args.no_icp), None
 
 
+def _write_overlays(dataset: Any, per_scene: list[Any], out: Path) -> None:
+    """Each of the first bins' detections drawn over its depth (:mod:`slprnet.visualize.overlay`)."""
+    from slprnet.visualize.overlay import OverlayItem, render_overlay
+
+    names = dataset.object_names
+    meshes = {name: dataset.object_mesh(name) for name in names}
+    diameters = {name: float(dataset.object_info(name)["diameter_m"]) for name in names}
+    out.mkdir(parents=True, exist_ok=True)
+    for index, detections in enumerate(per_scene):
+        scene = dataset[index]
+        items = [
+            OverlayItem(d.class_name, names.index(d.class_name) + 1, d.R, d.t, d.score) for d in detections
+        ]
+        image = render_overlay(
+            scene.depth_m(),
+            scene.camera,
+            items,
+            meshes,
+            diameters,
+            title=f"{scene.name or index}: {len(items)}",
+        )
+        image.save(out / f"scene_{index:06d}.png")  # type: ignore[attr-defined]
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -138,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit < 1:
         raise CliError(f"--limit must be at least 1, got {args.limit}")
+    if args.overlays < 0:
+        raise CliError(f"--overlays must be >= 0, got {args.overlays}")
     try:
         dataset = load_dataset(args.data)
     except (FileNotFoundError, ShardError) as exc:
@@ -162,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
     report["model"] = model
     report["command"] = "slprnet " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     path = write_report(report, args.out, plots=not args.no_plots)
+    if args.overlays > 0:
+        _write_overlays(dataset, report["_detections"][: args.overlays], args.out / "overlays")
     public = {k: v for k, v in report.items() if not k.startswith("_")}
     if args.json:
         print(json.dumps(public, indent=2))

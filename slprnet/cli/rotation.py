@@ -77,6 +77,26 @@ def register(parser: argparse.ArgumentParser) -> None:
     )
     export.set_defaults(handler=_export)
 
+    card = sub.add_parser(
+        "card",
+        help="measure a kept stage anew in the model card (a new first stage, the same rotation stage)",
+        description="Write the rotation error and the pipeline's evaluations into the card section of "
+        "the rotation stage beside --model, without re-exporting the stage (it must be the file the "
+        "section describes).",
+    )
+    card.add_argument("--model", required=True, type=Path, help="the first stage's graph")
+    card.add_argument(
+        "--stage-report", type=Path, default=None, help="benchmarks/model/rotation_stage.py report"
+    )
+    card.add_argument(
+        "--eval-report",
+        type=Path,
+        action="append",
+        default=[],
+        help="`slprnet eval` report.json (repeatable)",
+    )
+    card.set_defaults(handler=_card)
+
 
 def _crops(args: argparse.Namespace) -> int:
     from slprnet.evaluation.detectors import load_estimator
@@ -171,22 +191,42 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_json(path: Path | None) -> Any:
+    if path is None:
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise CliError(f"cannot read {path}: {exc}") from None
+
+
+def _card(args: argparse.Namespace) -> int:
+    from model_export.rotation_stage import refresh_card_section
+
+    context = {
+        "stage_report": _read_json(args.stage_report),
+        "eval_reports": [_read_json(p) for p in args.eval_report],
+    }
+    try:
+        section = refresh_card_section(args.model, context)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    print(
+        json.dumps(
+            {"file": section["file"], "sha256": section["sha256"], "evaluations": len(section["evaluations"])}
+        )
+    )
+    return 0
+
+
 def _export(args: argparse.Namespace) -> int:
     from model_export.rotation_stage import RotationExportError, export_rotation_stage
 
-    def read(path: Path | None) -> Any:
-        if path is None:
-            return None
-        try:
-            return json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise CliError(f"cannot read {path}: {exc}") from None
-
     context = {
-        "train_summary": read(args.train_summary),
-        "crops_summary": read(args.crops_summary),
-        "stage_report": read(args.stage_report),
-        "eval_reports": [read(p) for p in args.eval_report],
+        "train_summary": _read_json(args.train_summary),
+        "crops_summary": _read_json(args.crops_summary),
+        "stage_report": _read_json(args.stage_report),
+        "eval_reports": [_read_json(p) for p in args.eval_report],
     }
     try:
         result = export_rotation_stage(

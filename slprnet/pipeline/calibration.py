@@ -34,7 +34,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CALIBRATION_FILENAME", "ClassCalibration", "ScoreCalibration", "fit_calibration"]
+__all__ = [
+    "CALIBRATION_FILENAME",
+    "ClassCalibration",
+    "ScoreCalibration",
+    "card_section",
+    "fit_calibration",
+    "record_in_card",
+]
 
 CALIBRATION_FILENAME = "slprnet_calibration.json"
 FORMAT = "slprnet-score-calibration"
@@ -197,3 +204,35 @@ def fit_calibration(
         )
         curves[name] = ClassCalibration(slope, intercept, n, k)
     return ScoreCalibration(curves, dict(fitted_on or {}))
+
+
+def card_section(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The model card's ``score_calibration`` section of the calibration file at ``path``: the file, its
+    sha256, the curves and what they were fitted on (the data, the precision at thresholds before and
+    after)."""
+    import hashlib
+
+    file = Path(path)
+    data = ScoreCalibration.load(file).to_dict()
+    return {
+        "file": file.name,
+        "sha256": hashlib.sha256(file.read_bytes()).hexdigest(),
+        "classes": data["classes"],
+        "fitted_on": data["fitted_on"],
+    }
+
+
+def record_in_card(card: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:
+    """Write :func:`card_section` of the calibration at ``path`` into the model card at ``card``."""
+    target = Path(card)
+    data = json.loads(target.read_text())
+    data["score_calibration"] = card_section(path)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=1)
+            fh.write("\n")
+        os.replace(tmp, target)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

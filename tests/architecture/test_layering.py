@@ -113,6 +113,8 @@ FIRST_PARTY_ALLOWED: dict[str, set[str]] = {
     "slprnet.geometry": set(),
     "slprnet.objects": {"slprnet.geometry"},
     "slprnet.pipeline": {"slprnet.geometry", "slprnet.objects"},
+    # Pictures of answers: drawn by the service and the evaluation alike.
+    "slprnet.visualize": {"slprnet.geometry"},
     "slprnet.scenes": {"slprnet", "slprnet.geometry", "slprnet.objects"},
     "slprnet.network": {"slprnet", "slprnet.geometry"},
     "slprnet.training": {
@@ -131,11 +133,18 @@ FIRST_PARTY_ALLOWED: dict[str, set[str]] = {
         "slprnet.pipeline",
         "slprnet.scenes",
         "slprnet.network",
+        "slprnet.visualize",
     },
     # The demo is a client of the service: the SDK, never the pipeline or the service's insides.
     "slprnet.demo": {"slprnet", "slprnet.geometry", "slprnet.objects", "slprnet.scenes", "slprnet_client"},
     "service.settings": {"slprnet.geometry", "slprnet.objects", "slprnet.pipeline"},
-    "service.core": {"service.settings", "slprnet.geometry", "slprnet.objects", "slprnet.pipeline"},
+    "service.core": {
+        "service.settings",
+        "slprnet.geometry",
+        "slprnet.objects",
+        "slprnet.pipeline",
+        "slprnet.visualize",
+    },
     "service.api": {"service.core", "service.settings", "slprnet", "slprnet.geometry", "slprnet.pipeline"},
     "service.grpc_api": {"service.core", "service.settings", "slprnet.geometry", "slprnet.pipeline"},
     "slprnet_client": set(),
@@ -147,6 +156,7 @@ FORBIDDEN_THIRD_PARTY = {
     "slprnet.objects": {"torch"},
     "slprnet.scenes": {"torch"},
     "slprnet.pipeline": {"torch"},
+    "slprnet.visualize": {"torch", "matplotlib"},
     "slprnet.demo": {"torch"},
     "service": {"torch"},
     "slprnet_client": {"torch"},

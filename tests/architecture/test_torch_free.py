@@ -14,6 +14,7 @@ TORCH_FREE = [
     "slprnet.scenes",
     "slprnet.pipeline",
     "slprnet.evaluation",
+    "slprnet.visualize",
     "service",
 ]
 

@@ -79,7 +79,8 @@ def test_openapi_documents_the_contract() -> None:
 
 def test_the_document_requires_a_key_only_where_one_is_configured() -> None:
     """Without SLPRNET_API_KEY no operation requires one (the server answers without it); with a key, the
-    estimates and the model descriptions do (v1 and KServe v2), and health, metrics and /v2 never."""
+    estimates, the recent answers and the model descriptions do (v1 and KServe v2), and health, metrics,
+    the viewer page and /v2 never."""
     from pydantic import SecretStr
 
     from service.main import create_app
@@ -93,6 +94,8 @@ def test_the_document_requires_a_key_only_where_one_is_configured() -> None:
     assert required(keyed) == {
         "/v1/poses",
         "/v1/poses/depth",
+        "/v1/requests/{request_id}",
+        "/v1/requests/{request_id}/overlay.png",
         "/v1/models",
         "/v2/models/{model_name}",
         "/v2/models/{model_name}/ready",

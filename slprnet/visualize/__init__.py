@@ -1,0 +1,1 @@
+"""Pictures of the pipeline's answers (:mod:`slprnet.visualize.overlay`), torch-free and matplotlib-free."""
