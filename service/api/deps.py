@@ -95,8 +95,12 @@ def pose_options(
     max_instances: Annotated[
         int | None, Query(ge=1, le=10000, description="at most this many detections, best score first")
     ] = None,
-    min_score: Annotated[float | None, Query(description="drop detections scoring below this (0..1)")] = None,
-    max_depth: Annotated[float | None, Query(description="ignore points farther than this z, metres")] = None,
+    min_score: Annotated[
+        float | None, Query(ge=0.0, le=1.0, description="drop detections scoring below this (0..1)")
+    ] = None,
+    max_depth: Annotated[
+        float | None, Query(gt=0.0, le=1e6, description="ignore points farther than this z, metres")
+    ] = None,
     icp: Annotated[bool, Query(description="refine the poses with ICP")] = True,
     stop_early: Annotated[
         bool,

@@ -120,6 +120,20 @@ DEPTH_BODY: dict[str, Any] = {
 }
 
 ERRORS = problem_responses(400, 401, 413, 415, 422, 503, 504)
+# An answer's request id names it again, and its picture, for a while (service.core.overlays): OpenAPI
+# links, so generated clients and stateful fuzzers can follow them.
+ANSWER_LINKS = {
+    200: {
+        "description": "Successful Response",
+        "links": {
+            name: {"operationId": operation, "parameters": {"request_id": "$response.body#/request_id"}}
+            for name, operation in (
+                ("RecentAnswer", "recent_answer_v1_requests__request_id__get"),
+                ("AnswerOverlay", "request_overlay_v1_requests__request_id__overlay_png_get"),
+            )
+        },
+    }
+}
 
 
 def decode_json_points(data: bytes) -> np.ndarray:
@@ -169,7 +183,7 @@ async def _read_upload(request: Request) -> tuple[bytes, str | None, str, dict[s
 @router.post(
     "/v1/poses",
     response_model=PoseResponse,
-    responses=ERRORS,
+    responses={**ANSWER_LINKS, **ERRORS},
     summary="Poses of the instances in a point cloud",
     openapi_extra=CLOUD_BODY,
 )
@@ -253,7 +267,7 @@ def _pixels(name: str, query: int | None, fields: dict[str, str]) -> int:
 @router.post(
     "/v1/poses/depth",
     response_model=PoseResponse,
-    responses=ERRORS,
+    responses={**ANSWER_LINKS, **ERRORS},
     summary="Poses of the instances in a depth image",
     openapi_extra=DEPTH_BODY,
 )

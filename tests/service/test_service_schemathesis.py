@@ -1,5 +1,6 @@
-"""Property-based run of schemathesis against the real server from openapi/openapi.json: no 5xx, responses
-conform to the documented content types, schemas and headers, and nothing hangs."""
+"""Property-based run of schemathesis against the real server from openapi/openapi.json: no 5xx, status
+codes, content types and schemas as documented, data outside the document refused, data inside it
+accepted (up to what a document cannot say: tests/service/schemathesis.toml), and nothing hangs."""
 
 from __future__ import annotations
 
@@ -26,12 +27,15 @@ def schemathesis_command() -> list[str]:
 def test_schemathesis_finds_no_server_errors(server, tmp_path) -> None:
     cmd = [
         *schemathesis_command(),
+        "--config-file",
+        str(Path(__file__).with_name("schemathesis.toml")),
         "run",
         str(REPO / "openapi" / "openapi.json"),
         "--url",
         server.url,
         "--checks",
-        "not_a_server_error,content_type_conformance,response_schema_conformance,response_headers_conformance",
+        "not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance,"
+        "response_headers_conformance,negative_data_rejection,positive_data_acceptance",
         "--max-examples",
         "30",
         "--workers",
