@@ -175,7 +175,8 @@ def make_scene(class_names: Sequence[str], n_objects: int, seed: int) -> dict[st
     one of ``class_names``: the shard arrays. (The ``easy`` preset spreads a few parts flat over a wide
     floor, which the shipped model never saw in training.)"""
     from slprnet.objects.catalog import load_catalog
-    from slprnet.scenes.generator import SceneGenerator, apply_preset
+    from slprnet.scenes.generator import SceneGenerator
+    from slprnet.scenes.presets import apply_preset
     from slprnet.scenes.scene_object import SceneObject
 
     catalog = load_catalog()

@@ -29,7 +29,8 @@ from typing import Any
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from slprnet.objects.catalog import load_catalog
-from slprnet.scenes.generator import GeneratorConfig, apply_preset, generate_dataset
+from slprnet.scenes.generator import GeneratorConfig, generate_dataset
+from slprnet.scenes.presets import apply_preset
 from slprnet.scenes.scene_object import load_scene_objects
 from slprnet.scenes.shard import load_dataset
 from slprnet.scenes.stats import dataset_stats

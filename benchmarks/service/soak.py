@@ -8,7 +8,10 @@ warm-up, runs ``--clients`` threads through the SDK (no retries: every failure i
 drawn at random: a robot's pick request (``max_instances=1, min_score=0.5, stop_early``) as an HTTP cloud,
 an HTTP depth PNG or a gRPC unary call; a short gRPC stream (opened, three frames, closed); a whole frame
 with a 3 s deadline (answered 504 when it takes longer: a documented outcome); and a client that gives up
-after 50 ms (HTTP or gRPC: the server stops that estimate at its deadline). Reported: p50 / p95 per minute
+after 50 ms (HTTP or gRPC: the server stops that estimate at its deadline); a pick request of a camera
+never seen before (a new ``track_id`` each time: the server's track store fills and evicts), and the
+picture of the client's last HTTP answer (``GET /v1/requests/{id}/overlay.png``: the store of recent
+answers fills and evicts too). Reported: p50 / p95 per minute
 of the pick requests, outcomes by kind (``ok``, ``deadline`` = 504 / DEADLINE_EXCEEDED, ``gave_up`` = the
 client's own timeout, ``overload`` = 429 / 503, ``error`` = anything else: the goal is none), the server's
 RSS after warm-up, after the first minute and at the end, and its growth after the first minute.
@@ -83,18 +86,37 @@ class Soak:
         rng = random.Random(index)
         http = PoseClient(self.http, retries=0, timeout=60)
         grpc = PoseClient(self.grpc, retries=0, timeout=60)
+        cameras = 0
+        last_http: Any = None
         try:
             while time.perf_counter() < until:
                 kind = rng.choices(
-                    ["pick_http_cloud", "pick_http_depth", "pick_grpc", "stream", "whole_frame", "give_up"],
-                    weights=[3, 3, 3, 1, 1, 1],
-                )[0]
+                    ["pick_http_cloud", "pick_http_depth", "pick_grpc", "stream", "whole_frame", "give_up",
+                     "new_camera", "overlay"],
+                    weights=[3, 3, 3, 1, 1, 1, 2, 1],
+                )[0]  # fmt: skip
                 t0 = time.perf_counter()
                 try:
                     if kind == "pick_http_cloud":
-                        http.estimate(self.points, PICK)
+                        last_http = http.estimate(self.points, PICK)
                     elif kind == "pick_http_depth":
-                        http.estimate_depth(self.png, INTRINSICS, DEPTH_SCALE, PICK)
+                        last_http = http.estimate_depth(self.png, INTRINSICS, DEPTH_SCALE, PICK)
+                    elif kind == "new_camera":
+                        cameras += 1
+                        camera = f"soak-{index}-camera-{cameras}"
+                        last_http = http.estimate_depth(
+                            self.png, INTRINSICS, DEPTH_SCALE, PICK, track_id=camera
+                        )
+                    elif kind == "overlay":
+                        if last_http is None:
+                            continue
+                        try:
+                            http.overlay(last_http)
+                        except PoseServiceError as exc:
+                            if exc.status != 404:  # evicted by the other clients' answers: documented
+                                raise
+                            self._record(start, t0, kind, "evicted")
+                            continue
                     elif kind == "pick_grpc":
                         grpc.estimate_depth(self.png, INTRINSICS, DEPTH_SCALE, PICK)
                     elif kind == "stream":

@@ -122,7 +122,7 @@ DEPTH_BODY: dict[str, Any] = {
 ERRORS = problem_responses(400, 401, 413, 415, 422, 503, 504)
 # An answer's request id names it again, and its picture, for a while (service.core.overlays): OpenAPI
 # links, so generated clients and stateful fuzzers can follow them.
-ANSWER_LINKS = {
+ANSWER_LINKS: dict[int | str, dict[str, Any]] = {
     200: {
         "description": "Successful Response",
         "links": {

@@ -114,7 +114,8 @@ def _frame(classes: list[str], n_objects: int, seed: int) -> tuple[np.ndarray, i
     """A rendered bin: (depth (480, 640) uint16 in DEPTH_SCALE units, number of parts)."""
     from slprnet.objects.catalog import load_catalog
     from slprnet.scenes.camera import CameraIntrinsics
-    from slprnet.scenes.generator import SceneGenerator, apply_preset
+    from slprnet.scenes.generator import SceneGenerator
+    from slprnet.scenes.presets import apply_preset
     from slprnet.scenes.scene_object import SceneObject
 
     catalog = load_catalog()

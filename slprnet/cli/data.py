@@ -199,8 +199,9 @@ def _generate(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from slprnet.scenes.generator import GeneratorConfig, apply_preset, generate_dataset
+    from slprnet.scenes.generator import GeneratorConfig, generate_dataset
     from slprnet.scenes.physics import PhysicsError, check_objects_fit
+    from slprnet.scenes.presets import apply_preset
     from slprnet.scenes.scene_object import load_scene_objects
     from slprnet.scenes.shard import load_dataset
     from slprnet.scenes.stats import dataset_stats, format_stats

@@ -106,10 +106,10 @@ def demo_scene_config(objects: Sequence[Any]) -> Any:
     """The scene generator's ``hard`` preset (bin, camera, sensor noise) for these objects.
 
     The bin and the camera are those of the preset's training scenes (a 30 cm deep bin sized by
-    :func:`slprnet.scenes.generator.hard_bin` for 45 parts, the camera 0.5 m above the rim), so the
+    :func:`slprnet.scenes.presets.hard_bin` for 45 parts, the camera 0.5 m above the rim), so the
     service sees frames like the ones it was trained on; only the number of parts differs.
     """
-    from slprnet.scenes.generator import apply_preset, hard_bin
+    from slprnet.scenes.presets import apply_preset, hard_bin
 
     return apply_preset("hard", objects, {"bin": hard_bin(objects)})
 

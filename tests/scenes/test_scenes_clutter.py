@@ -13,8 +13,9 @@ from slprnet.cli.main import main
 from slprnet.scenes.camera import KINECT_V2_DEPTH, look_down_pose
 from slprnet.scenes.container import BinSpec
 from slprnet.scenes.distractors import DistractorConfig, clutter_object, shares_a_face, sorted_extents
-from slprnet.scenes.generator import CELL_NOISE, GeneratorConfig, apply_preset, generate_dataset
+from slprnet.scenes.generator import GeneratorConfig, generate_dataset
 from slprnet.scenes.noise import NoiseConfig, apply_depth_noise
+from slprnet.scenes.presets import CELL_NOISE, apply_preset
 from slprnet.scenes.render import DepthRenderer
 from slprnet.scenes.scene_object import SceneObject, load_scene_objects
 from slprnet.scenes.shard import Dataset, load_dataset

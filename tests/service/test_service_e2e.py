@@ -33,7 +33,8 @@ def generate_bins(model_server, catalog, parts: tuple[int, int], seed: int) -> l
     """Three bins like the shipped model's test split: hard preset (a pile in the bin, noise on), one class
     per bin, ``parts`` (min, max) parts each. The easy preset (a few parts spread flat over a wide floor)
     is outside what the model was trained on: it found none of them."""
-    from slprnet.scenes.generator import SceneGenerator, apply_preset
+    from slprnet.scenes.generator import SceneGenerator
+    from slprnet.scenes.presets import apply_preset
     from slprnet.scenes.scene_object import SceneObject
 
     info = httpx.get(f"{model_server.url}/v1/models", timeout=10).json()
