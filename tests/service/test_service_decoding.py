@@ -9,7 +9,7 @@ import open3d as o3d
 import pytest
 from service_testlib import npy_bytes, pcd_bytes, ply_bytes, png16_bytes
 
-from service.core import decoding
+from service.core import decoding, point_files
 from service.core.errors import BadRequest, InvalidInput, PayloadTooLarge, UnsupportedMediaType
 
 RNG = np.random.default_rng(0)
@@ -58,7 +58,7 @@ def test_ply_big_endian_with_extra_properties_and_faces() -> None:
         b"property list uchar int vertex_indices\nend_header\n"
     )
     data = header + table.tobytes() + b"\x03" + np.array([0, 1, 2], ">i4").tobytes()
-    out = decoding.decode_ply(data, 10)
+    out = point_files.decode_ply(data, 10)
     np.testing.assert_allclose(out, POINTS[:3], rtol=1e-7)
 
 
@@ -108,7 +108,7 @@ def test_ply_big_endian_with_extra_properties_and_faces() -> None:
 )
 def test_ply_errors(data: bytes, error: type, message: str) -> None:
     with pytest.raises(error) as info:
-        decoding.decode_ply(data, 1000)
+        point_files.decode_ply(data, 1000)
     assert message in info.value.detail
 
 
@@ -149,7 +149,7 @@ def test_ply_errors(data: bytes, error: type, message: str) -> None:
 )
 def test_pcd_errors(data: bytes, error: type, message: str) -> None:
     with pytest.raises(error) as info:
-        decoding.decode_pcd(data, 1000)
+        point_files.decode_pcd(data, 1000)
     assert message in info.value.detail
 
 
@@ -163,10 +163,10 @@ def test_pcd_with_rgb_and_count_fields() -> None:
     )
     for i, axis in enumerate("xyz"):
         rows[axis] = POINTS[:2, i]
-    out = decoding.decode_pcd(header + rows.tobytes(), 10)
+    out = point_files.decode_pcd(header + rows.tobytes(), 10)
     assert np.array_equal(out.astype(np.float32), POINTS[:2])
     text = header.replace(b"binary", b"ascii") + b"0 0 0 1 2 3 7\n0 0 0 4 5 6 7\n"
-    assert decoding.decode_pcd(text, 10).tolist() == [[1, 2, 3], [4, 5, 6]]
+    assert point_files.decode_pcd(text, 10).tolist() == [[1, 2, 3], [4, 5, 6]]
 
 
 def test_npy_checks_header_before_loading() -> None:
