@@ -30,7 +30,8 @@ from service.api.deps import (
 from service.api.errors import problem_responses, request_id_of
 from service.api.schemas import PointsBody, PoseResponse
 from service.core import decoding
-from service.core.engine import InferenceEngine, Intrinsics, depth_encoding
+from service.core.depth_request import Intrinsics, depth_encoding
+from service.core.engine import InferenceEngine
 from service.core.errors import BadRequest, InvalidInput, NotFound, ServiceError, UnsupportedMediaType
 from service.settings import Settings
 from slprnet.pipeline.estimator import EstimateOptions

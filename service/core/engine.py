@@ -28,15 +28,15 @@ import dataclasses
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from service.core.admission import Admission
+from service.core.depth_request import Intrinsics
 from service.core.errors import InvalidInput, NotReady, PayloadTooLarge, TimedOut
 from service.core.metrics import ServiceMetrics
 from service.core.model import ModelUnavailable as ModelUnavailable  # re-exported, as is warmup_cloud
@@ -45,7 +45,7 @@ from service.core.model import warmup_cloud as warmup_cloud
 from service.core.overlays import RecentAnswers
 from service.core.tracks import TrackStore, check_track_id
 from service.settings import Settings
-from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding
+from slprnet.geometry.camera import DepthEncoding
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.estimator import (
     EstimateOptions,
@@ -61,46 +61,6 @@ log = logging.getLogger(__name__)
 
 STAGES = ("decode", "queue", "preprocess", "inference", "postprocess", "icp")
 _PROCESSES_LOST = "an estimator process died; the service must be restarted"
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """The pinhole intrinsics a depth request states (pixels), as received, before its image is decoded;
-    ``width`` / ``height`` 0 = not stated by the client.
-
-    A transport record, not a second camera type: the estimate makes the one camera of it,
-    :class:`~slprnet.geometry.camera.CameraIntrinsics`, with the decoded image's size (:meth:`camera`), so
-    its checks surface as :class:`~service.core.errors.InvalidInput` like every other pipeline error.
-    """
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int = 0
-    height: int = 0
-
-    def camera(self, depth: np.ndarray) -> CameraIntrinsics:
-        """The camera of the decoded ``(H, W)`` ``depth`` (whose size decoding has checked against the
-        stated one).
-
-        Raises:
-            ValueError: a bad depth image or intrinsics.
-        """
-        return CameraIntrinsics.for_image(depth, self.fx, self.fy, self.cx, self.cy)
-
-
-def depth_encoding(scale: float, offset: float = 0.0, invalid: Sequence[float] = ()) -> DepthEncoding:
-    """The encoding a depth request states: ``z = offset + scale * value``, ``invalid`` raw values (none
-    stated: 0) meaning no measurement.
-
-    Raises:
-        InvalidInput: a scale that is not positive, a non-finite offset or invalid value.
-    """
-    try:
-        return DepthEncoding(float(scale), float(offset), tuple(float(v) for v in invalid) or (0.0,))
-    except ValueError as exc:
-        raise InvalidInput(str(exc)) from None
 
 
 class InferenceEngine:

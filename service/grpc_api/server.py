@@ -35,7 +35,8 @@ from grpc_health.v1._async import HealthServicer
 from grpc_reflection.v1alpha import reflection
 
 from service.core import decoding
-from service.core.engine import InferenceEngine, Intrinsics, depth_encoding
+from service.core.depth_request import Intrinsics, depth_encoding
+from service.core.engine import InferenceEngine
 from service.core.errors import InvalidInput, NotReady, ServiceError, Unavailable
 from service.core.tls import TlsFiles
 from service.core.tracks import TrackStore

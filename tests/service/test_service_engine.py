@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from service_testlib import CX, CY, DEPTH_SCALE, FX, FY, render_scene
 
-from service.core.engine import InferenceEngine, Intrinsics, ModelUnavailable, warmup_cloud
+from service.core.depth_request import Intrinsics
+from service.core.engine import InferenceEngine, ModelUnavailable, warmup_cloud
 from service.core.errors import InvalidInput, NotReady, Overloaded, PayloadTooLarge, TimedOut
 from service.grpc_api.mailbox import LatestMailbox
 from service.settings import Settings, available_cpus, shipped_model_path
