@@ -44,7 +44,8 @@ def register(parser: argparse.ArgumentParser) -> None:
         "--init",
         type=Path,
         default=None,
-        help="start from this checkpoint's network weights (fine-tuning; fresh optimiser and schedule)",
+        help="start from this checkpoint's network weights (fine-tuning; fresh optimiser and schedule; "
+        "another class list keeps the shared classes' channels and grows the rest)",
     )
     parser.add_argument(
         "--init-sampler",

@@ -93,3 +93,60 @@ class PoseHeads(nn.Module):
             "rotation_params": params,
             "visibility": vis,
         }
+
+
+def remap_class_channels(
+    state: dict[str, torch.Tensor], old_names: Sequence[str], new_names: Sequence[str], prefix: str = "heads."
+) -> tuple[dict[str, torch.Tensor], list[str]]:
+    """A trained network's state for another class list: fine-tuning to new parts from trained weights.
+
+    The class-dependent tensors are the segmentation head's output layer (``C + 1`` rows) and the first
+    layer of the centre and rotation heads (``F + C + 1`` input channels, the class probabilities
+    appended to the features). Background and every class of ``new_names`` also in ``old_names`` keep their
+    trained rows and channels; a new class starts from the mean of the old classes' (a generic "object",
+    which the data then tells apart). Every other tensor is returned as it is.
+
+    Args:
+        state: a :class:`SLPRNet` ``state_dict`` trained on ``old_names``.
+        old_names, new_names: ``C_old`` and ``C_new`` class names in class-index order (1..C).
+
+    Returns:
+        ``(state, new)``: the remapped state and the names of the classes that start from the mean.
+
+    Raises:
+        ValueError: ``state`` does not hold heads of ``len(old_names)`` classes.
+    """
+    c_old = len(old_names) + 1
+    seg = sorted(
+        (k for k in state if k.startswith(f"{prefix}seg.") and k.endswith(".weight") and state[k].ndim == 3),
+        key=lambda k: int(k[len(f"{prefix}seg.") :].split(".")[0]),
+    )
+    if not seg or state[seg[-1]].shape[0] != c_old:
+        raise ValueError(
+            f"the state's segmentation head does not have {c_old} outputs ({len(old_names)} classes)"
+        )
+    source = [0] + [old_names.index(n) + 1 if n in old_names else -1 for n in new_names]
+    fresh = [n for n in new_names if n not in old_names]
+
+    def pick(rows: torch.Tensor) -> torch.Tensor:
+        """``rows`` ``[C_old + 1, ...]`` in the new class order (a new class: the old classes' mean)."""
+        mean = rows[1:].mean(dim=0) if c_old > 1 else rows[0]
+        return torch.stack([rows[i] if i >= 0 else mean for i in source])
+
+    out = dict(state)
+    last = seg[-1]
+    out[last] = pick(state[last])
+    bias = last[: -len("weight")] + "bias"
+    if bias in state:
+        out[bias] = pick(state[bias])
+    for head in ("center", "rotation"):
+        key = f"{prefix}{head}.0.weight"
+        if key not in state:
+            continue
+        weight = state[key]  # [hidden, F + C_old + 1, 1]
+        features = weight.shape[1] - c_old
+        if features < 0:
+            raise ValueError(f"{key} has {weight.shape[1]} input channels, fewer than {c_old} classes")
+        classes = pick(weight[:, features:].transpose(0, 1)).transpose(0, 1)
+        out[key] = torch.cat([weight[:, :features], classes], dim=1).contiguous()
+    return out, fresh

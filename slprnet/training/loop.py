@@ -32,6 +32,7 @@ from typing import Any
 import torch
 
 from slprnet.network.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from slprnet.network.heads import remap_class_channels
 from slprnet.network.losses import slpr_losses
 from slprnet.network.model import SLPRNet
 from slprnet.network.symmetry import SymmetryTable
@@ -212,8 +213,10 @@ def train(
         stop_after: stop after this many steps of this call (the schedule still spans
             ``config.train.steps``); ``last.pt`` is written, so a later ``resume`` continues.
         init_from: a checkpoint whose network weights start this run (fine-tuning: the optimiser, the
-            schedule and the step count start afresh). Its classes and pose network must equal this run's;
-            its sampler may differ in kind or ``num_samples`` (the tensors that no longer fit restart).
+            schedule and the step count start afresh). Its pose network must equal this run's; its classes
+            may differ (the classes both know keep their trained channels, new ones start as the mean of
+            the old: :func:`~slprnet.network.heads.remap_class_channels`); its sampler may differ in kind
+            or ``num_samples`` (the tensors that no longer fit restart).
             Ignored on ``resume`` (the run's own checkpoint wins).
         init_sampler_from: with ``init_from``, a checkpoint whose learned sampler replaces ``init_from``'s
             sampler (resized when its ``K`` differs). A pose network trains ~17x faster per step behind
@@ -225,7 +228,7 @@ def train(
     Raises:
         FileExistsError: ``run_dir`` already holds a run and ``resume`` is false.
         FileNotFoundError: ``resume`` without a ``last.pt``.
-        TrainError: the config or classes differ from the checkpoint's (or ``init_from``'s);
+        TrainError: the config or classes differ from the checkpoint's (the config from ``init_from``'s);
             ``init_sampler_from`` without ``init_from``, or where this run's or that checkpoint's sampler is
             not learned, or its sampler's layers differ; CUDA asked for but absent.
         CheckpointError: ``last.pt`` is not a readable checkpoint.
@@ -270,10 +273,6 @@ def train(
             raise TrainError(
                 f"{init_from}: its model config differs from this run's in {differ} (init needs the same "
                 f"pose network; only {sorted(_SAMPLER_FIELDS)} may change)"
-            )
-        if list(initial.class_names) != list(classes.names):
-            raise TrainError(
-                f"{init_from}: classes {initial.class_names} differ from the data's {list(classes.names)}"
             )
     # Where the sampler's weights come from: init_from's own, or another checkpoint's learned sampler.
     sampler_origin = initial
@@ -323,6 +322,10 @@ def train(
         assert sampler_origin is not None
         state = {k: v for k, v in initial.model_state.items() if not k.startswith("sampler.")}
         state.update({k: v for k, v in sampler_origin.model_state.items() if k.startswith("sampler.")})
+        fresh: list[str] = []
+        if list(initial.class_names) != list(classes.names):
+            # Other parts: the class-dependent channels follow the names, new classes start as "an object".
+            state, fresh = remap_class_channels(state, list(initial.class_names), list(classes.names))
         restarted = _load_matching(model, state)
         resized = (
             model.sampler is not None
@@ -346,6 +349,12 @@ def train(
             )
             + (f"; restarted {len(restarted)} tensors of another shape or sampler" if restarted else "")
             + (f"; its sampler's output layer resized to K = {config.model.num_samples}" if resized else "")
+            + (
+                f"; classes {list(initial.class_names)} -> {list(classes.names)}"
+                + (f" ({', '.join(fresh)} new)" if fresh else "")
+                if list(initial.class_names) != list(classes.names)
+                else ""
+            )
         )
 
     batcher = SampleBatcher(

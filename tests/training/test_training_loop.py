@@ -179,9 +179,43 @@ def test_init_from_starts_with_the_checkpoints_weights(tmp_path: Path, scenes: l
     )
     with pytest.raises(TrainError, match="model config differs"):
         train(wider, src, CLASSES, tmp_path / "wider", progress=False, init_from=base.path)
-    renamed = ClassInfo(("a", "b"), CLASSES.symmetries, CLASSES.Lambda, CLASSES.diameters)
-    with pytest.raises(TrainError, match="classes"):
-        train(_config(1), src, renamed, tmp_path / "renamed", progress=False, init_from=base.path)
+    # Other parts (the data's classes are box and a new one): fine-tuned from the same weights, the
+    # classes both know keep their channels and the new one starts as "an object".
+    other = ClassInfo(("box", "new"), CLASSES.symmetries[::-1], CLASSES.Lambda[::-1], CLASSES.diameters[::-1])
+    lines: list[str] = []
+    grown = train(
+        _config(1), src, other, tmp_path / "grown", progress=False, init_from=base.path, log=lines.append
+    )
+    assert grown.steps == 1 and any("classes ['cyl', 'box'] -> ['box', 'new'] (new new)" in x for x in lines)
+
+
+def test_a_trained_head_is_remapped_to_another_class_list() -> None:
+    from slprnet.network.heads import remap_class_channels
+    from slprnet.network.model import SLPRNet
+
+    net = SLPRNet(_config(1).model, 3)  # classes a, b, c: 4 segmentation outputs
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    out, fresh = remap_class_channels(state, ["a", "b", "c"], ["c", "a", "d", "e"])
+    assert fresh == ["d", "e"]
+    seg = next(
+        k for k in state if k.startswith("heads.seg.") and k.endswith("weight") and state[k].shape[0] == 4
+    )
+    old, new = state[seg], out[seg]
+    assert new.shape[0] == 5
+    torch.testing.assert_close(new[0], old[0])  # background
+    torch.testing.assert_close(new[1], old[3])  # c
+    torch.testing.assert_close(new[2], old[1])  # a
+    torch.testing.assert_close(new[3], old[1:].mean(dim=0))  # d: a generic object
+    torch.testing.assert_close(new[4], new[3])
+    first = out["heads.center.0.weight"]
+    features = state["heads.center.0.weight"].shape[1] - 4
+    assert first.shape[1] == features + 5
+    torch.testing.assert_close(first[:, :features], state["heads.center.0.weight"][:, :features])
+    torch.testing.assert_close(first[:, features + 1], state["heads.center.0.weight"][:, features + 3])
+    # The remapped state loads into a network of the new class list.
+    SLPRNet(_config(1).model, 4).load_state_dict(out)
+    with pytest.raises(ValueError, match="does not have 3 outputs"):
+        remap_class_channels(state, ["a", "b"], ["a"])
 
 
 def test_init_from_another_sampler_size_keeps_the_pose_network(tmp_path: Path, scenes: list) -> None:
