@@ -59,9 +59,8 @@ def build_estimator(settings: Settings, quiet: bool = False) -> tuple[PoseEstima
         ModelUnavailable: the file is missing or not a usable SLPRNet ONNX model, or a class of the model
             is not in the object catalog.
     """
-    from slprnet.objects.catalog import load_catalog
     from slprnet.pipeline.loading import build_estimator as estimator_of
-    from slprnet.pipeline.loading import load_model
+    from slprnet.pipeline.loading import load_model, model_catalog
     from slprnet.pipeline.onnx_runner import ModelLoadError
 
     path = Path(settings.model_path)
@@ -80,7 +79,7 @@ def build_estimator(settings: Settings, quiet: bool = False) -> tuple[PoseEstima
         ) from None
     except ModelLoadError as exc:
         raise ModelUnavailable(str(exc)) from None
-    catalog = load_catalog()
+    catalog = model_catalog(path)
     missing = [name for name in info.class_names if name not in catalog]
     if missing:
         raise ModelUnavailable(

@@ -13,7 +13,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from slprnet.evaluation.runner import Detection
-from slprnet.objects.catalog import load_catalog
 from slprnet.pipeline.estimator import (
     EstimateOptions,
     ModelInfo,
@@ -21,7 +20,7 @@ from slprnet.pipeline.estimator import (
     PostprocessConfig,
     Runner,
 )
-from slprnet.pipeline.loading import load_calibration
+from slprnet.pipeline.loading import load_calibration, model_catalog, model_file
 from slprnet.pipeline.rotation_stage import STAGE_FILENAME, load_rotation_stage
 from slprnet.scenes.shard import Scene
 
@@ -50,7 +49,7 @@ def load_estimator(
         FileNotFoundError: no such model.
         ValueError: a sampler override for an ONNX model, or one the checkpoint cannot take.
     """
-    path = Path(model)
+    path = model_file(Path(model))
     if not path.exists():
         raise FileNotFoundError(f"model not found: {path}")
     runner: Runner
@@ -65,7 +64,7 @@ def load_estimator(
         loaded = load_model(
             path, intra_op_threads=threads, rotation_stage=rotation_stage, calibration=calibration
         )
-        catalog = load_catalog()
+        catalog = model_catalog(path)
         return build_estimator(
             loaded, [catalog.get(n) for n in loaded.info.class_names], config, workers=threads
         )
@@ -92,7 +91,7 @@ def load_estimator(
         # A checkpoint beside a rotation stage (the shipped slprnet.pt) is evaluated as the model it ships in.
         stage = load_rotation_stage(beside, info.class_names, threads)
     scores = load_calibration(path, info.class_names) if calibration else None
-    catalog = load_catalog()
+    catalog = model_catalog(path)
     return PoseEstimator(
         runner,
         info,

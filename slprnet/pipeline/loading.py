@@ -41,6 +41,25 @@ class LoadedModel:
         return self.path.parent / STAGE_FILENAME if self.rotation_stage is not None else None
 
 
+MODEL_FILENAME = "slprnet.onnx"
+OBJECTS_DIRNAME = "objects"
+
+
+def model_file(path: str | Path) -> Path:
+    """The first stage's graph of a model given as its ``.onnx`` file or as its folder."""
+    given = Path(path)
+    return given / MODEL_FILENAME if given.is_dir() else given
+
+
+def model_catalog(path: str | Path) -> Any:
+    """The object catalog a model needs: shipped and user objects, and those of the model's own folder
+    (``objects/`` beside the graph, where ``slprnet fit`` registers a user's parts)."""
+    from slprnet.objects.catalog import load_catalog
+
+    own = model_file(path).parent / OBJECTS_DIRNAME
+    return load_catalog(extra_dirs=[own] if own.is_dir() else None)
+
+
 def load_calibration(model_path: str | Path, class_names: Sequence[str]) -> ScoreCalibration | None:
     """The score calibration beside the model at ``model_path``, or None when there is none.
 
@@ -69,7 +88,7 @@ def load_model(
     when they lie beside it.
 
     Args:
-        path: the first stage's graph.
+        path: the first stage's graph, or the model's folder (its ``slprnet.onnx``).
         intra_op_threads, inter_op_threads: onnxruntime threads of the first stage (the rotation stage's
             batches are small: it takes ``intra_op_threads`` too).
         rotation_stage: load the rotation stage when present (False: the first stage alone).
@@ -80,7 +99,7 @@ def load_model(
         ModelLoadError: either stage or the calibration cannot be used (corrupt, wrong interface, other
             classes).
     """
-    model_path = Path(path)
+    model_path = model_file(path)
     runner = OnnxRunner(model_path, intra_op_threads, inter_op_threads)
     info = runner.model_info()
     stage = None
