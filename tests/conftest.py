@@ -41,6 +41,7 @@ SERVER_FILES = frozenset(
         "service/test_service_schemathesis.py",
         "service/test_service_tls.py",
         "service/test_service_viewer.py",
+        "training/test_training_fit.py",
     }
 )
 
@@ -63,6 +64,7 @@ SIM_FILES = frozenset(
         "scenes/test_scenes_shard.py",
         "scenes/test_scenes_sileane.py",
         "training/test_train_smoke.py",
+        "training/test_training_fit.py",
     }
 )
 

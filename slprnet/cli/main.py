@@ -21,6 +21,7 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("train", "slprnet.cli.train", "train SLPRNet on generated scenes"),
     ("rotation", "slprnet.cli.rotation", "build crops for, train and export the per-instance rotation stage"),
     ("eval", "slprnet.cli.evaluate", "evaluate a model or a baseline with the Siléane protocol"),
+    ("fit", "slprnet.cli.fit", "one command from your part's mesh to a model folder that serves it"),
     ("calibrate", "slprnet.cli.calibrate", "fit the score calibration of a model on held-out bins"),
     ("export", "slprnet.cli.export", "export a checkpoint to ONNX with the sampler fused in"),
     ("serve", "slprnet.cli.serve", "run the HTTP + gRPC pose service"),

@@ -54,10 +54,11 @@ def model_file(path: str | Path) -> Path:
 def model_catalog(path: str | Path) -> Any:
     """The object catalog a model needs: shipped and user objects, and those of the model's own folder
     (``objects/`` beside the graph, where ``slprnet fit`` registers a user's parts)."""
-    from slprnet.objects.catalog import load_catalog
+    from slprnet.objects.catalog import load_catalog, user_objects_dir
 
     own = model_file(path).parent / OBJECTS_DIRNAME
-    return load_catalog(extra_dirs=[own] if own.is_dir() else None)
+    extra = own.is_dir() and own.resolve() != user_objects_dir().resolve()
+    return load_catalog(extra_dirs=[own] if extra else None)
 
 
 def load_calibration(model_path: str | Path, class_names: Sequence[str]) -> ScoreCalibration | None:
