@@ -74,8 +74,8 @@ class PoseSearch:
     def calibrated(self, inst: Instance) -> Instance:
         """``inst`` scored by the calibration (the probability its pose is right), or as it is without one.
 
-        Only what leaves the search is calibrated: its own decisions (fallback, tracking, alternatives)
-        compare fits with fits.
+        Only what leaves the search is calibrated: its own decisions (fallback, tracking, alternatives,
+        merging duplicates) compare fits with fits.
         """
         if self.calibration is None:
             return inst
@@ -379,7 +379,7 @@ class PoseSearch:
                 wave = jobs[start : start + min(self.workers.workers, missing)]
                 run(wave)
                 start += len(wave)
-                kept = distinct([self.calibrated(f) for _, f in done])
+                kept = [self.calibrated(inst) for inst in distinct([f for _, f in done])]
                 missing = count - sum(inst.score >= threshold for inst in kept)
         priors = [
             PosePrior(
@@ -394,4 +394,6 @@ class PoseSearch:
             )
             for detected, found in done
         ]
-        return distinct([self.calibrated(found) for _, found in done]), priors
+        # Duplicates are merged by their fits (a decision of the search), then scored.
+        found = [self.calibrated(inst) for inst in distinct([f for _, f in done])]
+        return sorted(found, key=lambda inst: -inst.score), priors
