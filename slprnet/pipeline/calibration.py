@@ -148,6 +148,7 @@ class ScoreCalibration:
             with os.fdopen(fd, "w") as fh:
                 json.dump(self.to_dict(), fh, indent=2)
                 fh.write("\n")
+            os.chmod(tmp, 0o644)  # a shipped file, read by the service's own user (mkstemp makes 0600)
             os.replace(tmp, target)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
@@ -232,6 +233,7 @@ def record_in_card(card: str | os.PathLike[str], path: str | os.PathLike[str]) -
         with os.fdopen(fd, "w") as fh:
             json.dump(data, fh, indent=1)
             fh.write("\n")
+        os.chmod(tmp, 0o644)
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
