@@ -32,9 +32,10 @@ from slprnet.cli.errors import CliError
 
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254}
 # The parity tolerance of the shipped recipe (benchmarks/model/ship_model.sh: Gram-Schmidt of the 6-D
-# rotation output amplifies float32 rounding), and a sample-index agreement of 0.98: bins of one part kind
-# show more flat faces, whose ties the sampler's matching breaks either way (measured 0.985 on a plate).
-PARITY = ("--rtol", "5e-4", "--index-agreement", "0.98")
+# rotation output amplifies float32 rounding), a sample-index agreement of 0.98 and instance rotations
+# within 5e-4 rad (0.03 deg): bins of one part kind show more flat faces, whose ties the sampler's matching
+# breaks either way (measured on a plate: agreement 0.985, rotations 1.8e-4 rad apart).
+PARITY = ("--rtol", "5e-4", "--index-agreement", "0.98", "--pose-atol", "5e-4")
 
 
 def register(parser: argparse.ArgumentParser) -> None:
