@@ -187,7 +187,15 @@ CASES = [
         422,
         "stop_early needs max_instances",
     ),
-    ("negative max_depth", "/v1/poses", RAW, GOOD, {"max_depth": "-1"}, 422, "max_depth must be a positive"),
+    (
+        "negative max_depth",
+        "/v1/poses",
+        RAW,
+        GOOD,
+        {"max_depth": "-1"},
+        422,
+        "'max_depth': Input should be greater",
+    ),
     (
         "passes 0",
         "/v1/poses",
