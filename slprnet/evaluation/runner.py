@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from slprnet.evaluation.add import add_distance, adds_distance
 from slprnet.evaluation.scores import ScoredDetections, distractor_fraction, outcomes_in_input_order
@@ -131,6 +132,8 @@ def evaluate(
         per_scene.append(detections)
         occlusions.extend(float(o) for o in scene.inst_occlusion)
         has_distractors = bool(np.any(scene.instance_image <= -2))
+        # One index of the scene's cloud for every class's false detections on distractors.
+        cloud_tree = cKDTree(scene.points) if has_distractors else None
         scored.frames += 1
         scored.frames_with_distractors += int(has_distractors)
         for class_index, name in enumerate(names, start=1):
@@ -160,7 +163,10 @@ def evaluate(
             on_distractor = np.zeros(len(dets), dtype=bool)
             if false.any() and has_distractors:
                 share = distractor_fraction(
-                    scene, np.stack([d.t for d in dets])[false], np.full(int(false.sum()), obj.diameter_m / 2)
+                    scene,
+                    np.stack([d.t for d in dets])[false],
+                    np.full(int(false.sum()), obj.diameter_m / 2),
+                    cloud_tree,
                 )
                 on_distractor[false] = share > 0.5
             scored.add(name, [d.score for d in dets], outcome.tolist(), on_distractor.tolist())
