@@ -20,7 +20,7 @@ RUN set -eu; \
     src=/tmp/model_export/artifacts; \
     mkdir -p /opt/slprnet/model; \
     if [ -s "$src/slprnet.onnx" ]; then \
-        for f in slprnet.onnx slprnet.onnx.data slprnet_rotation.onnx slprnet_calibration.json slprnet.card.json; do \
+        for f in slprnet.onnx slprnet.onnx.data slprnet_rotation.onnx slprnet_segment.onnx slprnet_calibration.json slprnet.card.json; do \
             if [ -e "$src/$f" ]; then cp "$src/$f" /opt/slprnet/model/; fi; \
         done; \
     elif [ "$REQUIRE_MODEL" = "1" ]; then \

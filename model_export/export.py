@@ -320,10 +320,16 @@ def write_verified(
             parity=None if report is None else report.to_dict(),
             context=dict(card_context or {}),
         )
-        # A first stage re-exported beside an unchanged rotation stage keeps that stage's section.
+        # A first stage re-exported beside an unchanged rotation stage keeps that stage's section (and
+        # its segment stage's).
         carried = carried_section(card_target, target.parent)
         if carried is not None:
             card["rotation_stage"] = carried
+        segment = carried_section(card_target, target.parent, "segment_stage")
+        if segment is not None:
+            card["segment_stage"] = {
+                k: v for k, v in segment.items() if k not in ("rotation_error", "evaluations")
+            }
         calibration = target.parent / CALIBRATION_FILENAME
         if calibration.is_file():
             card["score_calibration"] = calibration_section(calibration)

@@ -266,16 +266,18 @@ def read_card(path: str | os.PathLike[str]) -> dict[str, Any]:
     return card
 
 
-def carried_section(card: str | os.PathLike[str], folder: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """The ``rotation_stage`` section of the model card at ``card`` when the stage file it describes lies
-    unchanged (same sha256) in ``folder``, for a first stage re-exported beside the same stage; None
-    otherwise. Its rotation error and evaluations are left out: they were measured behind the first
-    stage being replaced (:func:`refresh_card_section` measures them anew)."""
+def carried_section(
+    card: str | os.PathLike[str], folder: str | os.PathLike[str], name: str = "rotation_stage"
+) -> dict[str, Any] | None:
+    """The section ``name`` (``rotation_stage``, ``segment_stage``) of the model card at ``card`` when the
+    stage file it describes lies unchanged (same sha256) in ``folder``, for a first stage re-exported
+    beside the same stage; None otherwise. Its rotation error and evaluations are left out: they were
+    measured behind the first stage being replaced (:func:`refresh_card_section` measures them anew)."""
     path = Path(card)
     if not path.is_file():
         return None
     try:
-        section = json.loads(path.read_text()).get("rotation_stage")
+        section = json.loads(path.read_text()).get(name)
     except (OSError, ValueError, AttributeError):
         return None
     if not isinstance(section, dict) or "file" not in section:

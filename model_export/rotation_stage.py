@@ -10,30 +10,35 @@ renamed only once the check passed, so a failed export leaves nothing that looks
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import onnx
 import torch
 
-from model_export.export import ExportError, quiet_onnx_export
-from model_export.metadata import get_metadata, set_metadata
+from model_export.export import ExportError
+from model_export.metadata import set_metadata
 from model_export.model_card import carried_section
-from slprnet.pipeline.rotation_stage import INPUT_NAMES, OUTPUT_NAME, STAGE_FILENAME, OnnxRotationNetwork
+from model_export.stage_export import (
+    check_classes,
+    provenance,
+    stage_target,
+    torch_against_onnx,
+    trace_stage,
+    write_card_section,
+    write_checked,
+)
+from slprnet.pipeline.rotation_stage import INPUT_NAMES, OUTPUT_NAME, STAGE_FILENAME, onnx_rotation_network
 from slprnet.training.rotation_crops import CropSet
 from slprnet.training.rotation_loop import (
     RotationTrainConfig,
-    load_stage_checkpoint,
+    load_rotation_checkpoint,
     make_batch,
     network_from_checkpoint,
 )
 
-OPSET = 18
 # Relative tolerance of the logits against their range; the top-1 rotation must agree on nearly all crops
 # (ties between two neighbouring grid rotations can swap under float rounding).
 LOGIT_RTOL = 1e-3
@@ -44,44 +49,18 @@ class RotationExportError(Exception):
     """The exporter failed or the parity check did not pass."""
 
 
-def _trace(net: torch.nn.Module, config: RotationTrainConfig, num_classes: int) -> onnx.ModelProto:
-    m = torch.export.Dim("crops", min=1, max=65536)
-    example = (
-        torch.zeros(3, config.crop_points, 3),
-        torch.nn.functional.normalize(torch.ones(3, 3), dim=1),
-        torch.ones(3, dtype=torch.int64).clamp_max(num_classes),
-    )
-    try:
-        program = quiet_onnx_export(
-            net,
-            example,
-            input_names=list(INPUT_NAMES),
-            output_names=[OUTPUT_NAME],
-            dynamic_shapes=({0: m}, {0: m}, {0: m}),
-            opset_version=OPSET,
-        )
-    except ExportError as exc:
-        raise RotationExportError(str(exc)) from None
-    if program is None:
-        raise RotationExportError("torch.onnx.export returned no program")
-    return program.model_proto
-
-
 def parity(
     net: torch.nn.Module, onnx_path: Path, crops: CropSet, config: RotationTrainConfig, limit: int = 2048
 ) -> dict[str, Any]:
     """Torch against onnxruntime on up to ``limit`` stored crops: the largest logit difference relative to
     the logits' range, and the share of crops whose top-1 grid rotation agrees."""
-    runtime = OnnxRotationNetwork(onnx_path)
+    runtime = onnx_rotation_network(onnx_path)
     idx = np.arange(min(limit, len(crops)))
     batch = make_batch(crops, idx, config.crop_points, np.random.default_rng(0), False, 0.0)
-    with torch.no_grad():
-        want = net(batch["points"], batch["view"], batch["classes"]).numpy()
-    got = runtime(batch["points"].numpy(), batch["view"].numpy(), batch["classes"].numpy())
-    scale = float(np.ptp(want)) or 1.0
+    want, got, diff = torch_against_onnx(net, runtime, batch)
     return {
         "crops": len(idx),
-        "max_rel_diff": float(np.abs(got - want).max() / scale),
+        "max_rel_diff": diff,
         "top1_agreement": float(np.mean(got.argmax(1) == want.argmax(1))),
     }
 
@@ -109,22 +88,16 @@ def export_rotation_stage(
         ValueError: the checkpoint's classes are not the first stage's.
         RotationExportError: the exporter failed or parity did not pass.
     """
-    first = Path(first_stage)
-    if not first.is_file():
-        raise FileNotFoundError(f"no first stage at {first}")
-    target = first.parent / STAGE_FILENAME
-    if target.exists() and not overwrite:
-        raise FileExistsError(f"{target} exists (pass overwrite to replace it)")
-    payload = load_stage_checkpoint(checkpoint)
-    first_meta = get_metadata(onnx.load(str(first), load_external_data=False))
-    first_names = json.loads(first_meta["class_names"])
-    if list(payload["class_names"]) != list(first_names):
-        raise ValueError(
-            f"the stage's classes {payload['class_names']} are not the first stage's {first_names}"
-        )
+    first, target, first_meta = stage_target(first_stage, STAGE_FILENAME, overwrite)
+    payload = load_rotation_checkpoint(checkpoint)
+    first_names = check_classes(payload["class_names"], first_meta)
+    crops = CropSet.load(check_crops)
     config = RotationTrainConfig.from_dict(payload["config"])
     net = network_from_checkpoint(payload)
-    proto = _trace(net, config, len(first_names))
+    try:
+        proto = trace_stage(net, config.crop_points, len(first_names), INPUT_NAMES, OUTPUT_NAME)
+    except ExportError as exc:
+        raise RotationExportError(str(exc)) from None
     metadata = {
         "class_names": json.dumps(first_names),
         "symmetries": json.dumps(payload["symmetries"]),
@@ -132,41 +105,19 @@ def export_rotation_stage(
         "crop_points": str(config.crop_points),
         "grid": "super-Fibonacci (slprnet.geometry.rotations.super_fibonacci_rotations)",
         "version": version or first_meta.get("version", ""),
-        "training_steps": str(int(payload["step"])),
-        "training_wall_s": str(round(float(payload["wall_s"]), 1)),
-        "config": json.dumps(payload["config"], sort_keys=True),
-        "torch_version": torch.__version__,
-        "exported_at": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "opset": str(OPSET),
+        **provenance(payload),
     }
     set_metadata(proto, metadata)
-    tmp = target.with_name(target.name + ".partial")
-    try:
-        onnx.save(proto, str(tmp))
-        crops = CropSet.load(check_crops)
-        report = parity(net, tmp, crops, config)
-        if report["max_rel_diff"] > LOGIT_RTOL or report["top1_agreement"] < TOP1_AGREEMENT:
-            raise RotationExportError(f"parity failed: {report}")
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    digest = hashlib.sha256(target.read_bytes()).hexdigest()
-    record = {
-        "path": str(target),
-        "file": target.name,
-        "sha256": digest,
-        "bytes": target.stat().st_size,
-        "parity": report,
-        "metadata": metadata,
-    }
-    card = first.with_name(f"{first.stem}.card.json")
-    if card.is_file():
-        data = json.loads(card.read_text())
-        data["rotation_stage"] = card_section(record, payload, card_context or {})
-        tmp_card = card.with_name(card.name + ".partial")
-        tmp_card.write_text(json.dumps(data, indent=2) + "\n")
-        os.replace(tmp_card, card)
+    record = write_checked(
+        proto,
+        target,
+        lambda path: parity(net, path, crops, config),
+        lambda r: r["max_rel_diff"] <= LOGIT_RTOL and r["top1_agreement"] >= TOP1_AGREEMENT,
+        RotationExportError,
+    )
+    record["metadata"] = metadata
+    card = write_card_section(first, "rotation_stage", card_section(record, payload, card_context or {}))
+    if card is not None:
         record["card"] = str(card)
     return record
 
@@ -184,7 +135,6 @@ def refresh_card_section(first_stage: str | os.PathLike[str], card_context: dict
     card = first.with_name(f"{first.stem}.card.json")
     if not card.is_file():
         raise FileNotFoundError(f"no model card at {card}")
-    data = json.loads(card.read_text())
     section = carried_section(card, first.parent)
     if section is None:
         raise ValueError(f"{card} has no rotation_stage section for an unchanged {STAGE_FILENAME} beside it")
@@ -192,10 +142,7 @@ def refresh_card_section(first_stage: str | os.PathLike[str], card_context: dict
     section["evaluations"] = [
         {k: report.get(k) for k in _EVAL_KEYS} for report in card_context.get("eval_reports", [])
     ]
-    data["rotation_stage"] = section
-    tmp_card = card.with_name(card.name + ".partial")
-    tmp_card.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(tmp_card, card)
+    write_card_section(first, "rotation_stage", section)
     return section
 
 

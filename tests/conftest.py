@@ -58,6 +58,7 @@ SIM_FILES = frozenset(
         "export/test_export_cli.py",
         "export/test_export_parity.py",
         "network/test_network_rotation_stage.py",
+        "network/test_network_segment_stage.py",
         "scenes/test_scenes_cli.py",
         "scenes/test_scenes_determinism.py",
         "scenes/test_scenes_generator.py",

@@ -3,17 +3,18 @@ stage's per-instance rotation (the per-point head's, averaged over the instance'
 
     python benchmarks/model/rotation_stage.py [--model model_export/artifacts/slprnet.onnx]
         [--data data/test_single --data data/test_mixed] [--limit N] [--max-occlusion 0.5]
-        [--out benchmarks/out/rotation_stage/report.json]
+        [--no-segment-stage] [--grow-segments] [--out benchmarks/out/rotation_stage/report.json]
 
 The served path exactly: each bin goes through the model's :class:`~slprnet.pipeline.estimator.PoseEstimator`
-(network and clustering, no ICP), each detected instance's segment through the rotation stage
+(network, clustering and the segment stage when the model has one, no ICP), each detected instance's
+segment through the rotation stage
 (:meth:`slprnet.pipeline.search.PoseSearch.hypotheses`). A detection counts when the ground-truth instance
 most of its segment's points belong to has the detected class, covers at least half of the segment and is
 visible (occlusion at most ``--max-occlusion``). Errors are symmetry-aware
 (``slprnet.geometry.symmetry.rotation_error_deg``: the smallest angle over the class's group, the axis angle
 for revolution objects). Reported per class: median
-and share within 30 degrees of the top-1 hypothesis, share with any hypothesis within 30 degrees, and the
-same for the first stage's rotation.
+and share within 30 degrees of the top-1 hypothesis, share with any hypothesis within 30 degrees, the
+same for the first stage's rotation, and the median share of the part's stored points its segment holds.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from scipy.spatial import cKDTree
 
 from slprnet.evaluation.detectors import default_model_path, load_estimator
 from slprnet.geometry.symmetry import rotation_error_deg
+from slprnet.pipeline.config import PostprocessConfig
 from slprnet.pipeline.types import EstimateOptions
 from slprnet.scenes.container import dataset_bin_roi
 from slprnet.scenes.shard import load_dataset
@@ -48,14 +50,27 @@ def main() -> None:
     parser.add_argument("--limit", type=int, default=None, help="first N bins of each dataset")
     parser.add_argument("--max-occlusion", type=float, default=0.5)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--grow-segments",
+        action="store_true",
+        help="clusters' segments grown (PostprocessConfig.grow_segments) where there is no segment stage",
+    )
+    parser.add_argument(
+        "--no-segment-stage", action="store_true", help="the clusters' segments, not the segment stage's"
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/rotation_stage/report.json"))
     args = parser.parse_args()
     datasets = args.data or [Path("data/test_single"), Path("data/test_mixed")]
-    estimator = load_estimator(args.model, threads=args.threads)
+    config = PostprocessConfig(grow_segments=args.grow_segments)
+    estimator = load_estimator(
+        args.model, threads=args.threads, config=config, segment_stage=not args.no_segment_stage
+    )
     if estimator.rotation_stage is None:
         raise SystemExit(f"{args.model} has no rotation stage beside it")
     names = list(estimator.model_info.class_names)
-    rows: dict[str, dict[str, list[float]]] = {n: {"top1": [], "any": [], "first": []} for n in names}
+    rows: dict[str, dict[str, list[float]]] = {
+        n: {"top1": [], "any": [], "first": [], "coverage": []} for n in names
+    }
     detections = matched = 0
     stage_ms: list[float] = []
     for root in datasets:
@@ -88,12 +103,18 @@ def main() -> None:
                 row["top1"].append(errs[0])
                 row["any"].append(min(errs))
                 row["first"].append(rotation_error_deg(inst.R, truth, symmetry))
+                # The share of the part's stored points the segment holds.
+                _, nearest = tree.query(inst.segment)
+                own = np.unique(nearest[a["instance_id"][nearest] == j])
+                row["coverage"].append(len(own) / max(int(np.sum(a["instance_id"] == j)), 1))
     report = {
         "model": str(args.model),
         "datasets": [str(d) for d in datasets],
         "limit": args.limit,
         "max_occlusion": args.max_occlusion,
         "hypotheses": estimator.config.hypotheses,
+        "grow_segments": estimator.config.grow_segments,
+        "segment_stage": estimator.segment_stage is not None,
         "detections": detections,
         "matched_visible": matched,
         "stage_ms_per_bin_median": float(np.median(stage_ms)) if stage_ms else None,
@@ -103,6 +124,7 @@ def main() -> None:
                 "stage_top1": _summary(r["top1"]),
                 "stage_any_within_30": float(np.mean(np.asarray(r["any"]) < 30.0)) if r["any"] else None,
                 "first_stage": _summary(r["first"]),
+                "segment_coverage_median": float(np.median(r["coverage"])) if r["coverage"] else None,
             }
             for name, r in rows.items()
         },

@@ -1,18 +1,30 @@
 #!/usr/bin/env bash
 # The recipe of the shipped model: data generation, the first stage (SLPRNet, sampler fused in), the
-# rotation stage on the first stage's own segments, ONNX export of both with parity checks, evaluation on
-# the held-out hard test splits, and the one model card describing both. Every figure of the card comes
-# from this script.
+# segment stage that cuts each detected part's points, the rotation stage on those segments, ONNX export of
+# the three with parity checks, the score calibration, evaluation on the held-out hard test splits, and the
+# one model card describing them. Every figure of the card comes from this script.
 #
-# The default steps keep the shipped first stage (model_export/artifacts/slprnet.pt, v0.6 weights) and
-# train the rotation stage behind it, about 1.5 h on the 2-core machine:
+# v0.9.0 kept v0.8.0's first stage and trained the two later stages behind it (about 1.5 h on the 2-core
+# machine: segment stage 40 min, rotation stage 22 min, data, balls and crops 15 min, calibration and
+# evaluation 25 min):
+#   STEPS="data celldata balls segment crops rotation export calibrate eval" KEEP_FIRST=1 VERSION=0.9.0 \
+#     bash benchmarks/model/ship_model.sh
+#
+# The steps (the default: "data balls segment crops rotation export eval"):
 #
 #   data            the hard-preset bins (train 300 mixed + 300 single, val 30 mixed, test 50 single + 30 mixed)
+#   balls           the segment stage's balls of the training and validation bins: around the first stage's
+#                   detections and the true centres (slprnet segment balls)
+#   segment         the segment stage on those balls: configs/segment-stage.json (slprnet segment train),
+#                   exported beside a copy of the first stage and the current rotation stage ($SEGMENT_MODEL)
+#                   so that the crops are cut with it
 #   crops           per-instance crops of the training and validation bins: true segments and the first
-#                   stage's own predicted ones (slprnet rotation crops)
+#                   stage's own predicted ones (slprnet rotation crops; with the segment stage's masks once
+#                   it is trained)
 #   rotation        the rotation stage on those crops: configs/rotation-stage.json (slprnet rotation train)
-#   export          the first stage again under this VERSION (same weights, parity-checked) and the rotation
-#                   stage beside it (parity-checked); both written only once their check passed
+#   export          the first stage again under this VERSION (same weights, parity-checked; KEEP_FIRST=1 keeps
+#                   the shipped file) and the rotation and segment stages beside it (parity-checked); all
+#                   written only once every check passed
 #   eval            Siléane AP of the served pipeline on both test splits and the cell split, the
 #                   rotation-stage error per class, and the card (model_export/artifacts/slprnet.card.json)
 #
@@ -47,7 +59,7 @@ JOIN_CONFIG=${JOIN_CONFIG:-configs/shipped-v5-join.json}
 RUN=${RUN:-runs/shipped-v5}
 CONFIG=${CONFIG:-configs/shipped-v5.json}
 VERSION=${VERSION:-0.7.0}
-STEPS=${STEPS:-"data crops rotation export eval"}
+STEPS=${STEPS:-"data balls segment crops rotation export eval"}
 ART=model_export/artifacts
 # The first stage's weights: the shipped ones unless the recipe trains them (FIRST=$RUN/checkpoints/last.pt).
 FIRST=${FIRST:-$ART/slprnet.pt}
@@ -58,6 +70,12 @@ TRAIN_DATA=${TRAIN_DATA:-data/train}
 CELL_CONFIG=${CELL_CONFIG:-configs/cell-finetune.json}
 STAGE_CONFIG=${STAGE_CONFIG:-configs/rotation-stage.json}
 CROPS=${CROPS:-runs/rotation}
+SEGMENT_RUN=${SEGMENT_RUN:-runs/segment/stage}
+SEGMENT_CONFIG=${SEGMENT_CONFIG:-configs/segment-stage.json}
+BALLS=${BALLS:-runs/segment}
+# The first stage with the rotation stage and the freshly trained segment stage beside it: what the crops
+# are cut with.
+SEGMENT_MODEL=${SEGMENT_MODEL:-runs/segment/model}
 # The first stage's graph the crops are cut with: the shipped one, or the one this recipe trained.
 FIRST_ONNX=${FIRST_ONNX:-$ART/slprnet.onnx}
 # Parity tolerance of the continuous outputs (relative to their largest value). The rotation output is
@@ -66,6 +84,7 @@ FIRST_ONNX=${FIRST_ONNX:-$ART/slprnet.onnx}
 RTOL=${RTOL:-5e-4}
 REPORTS=${REPORTS:-benchmarks/out/model}
 
+mkdir -p "$REPORTS"
 has() { [[ " $STEPS " == *" $1 "* ]]; }
 train() {
   local out=$1
@@ -134,11 +153,39 @@ if [[ -f "$CELL_RUN/checkpoints/last.pt" ]] && { has finetune || [[ -n "${CELL:-
   TRAIN_DATA=data/train_all
 fi
 
+if has balls; then
+  mkdir -p "$BALLS"
+  "$SLPRNET" segment balls --data data/train_mixed --data data/train_single --model "$FIRST_ONNX" \
+    --out "$BALLS/balls_train.npz" --threads 2 --no-progress > "$BALLS/balls_train.json"
+  "$SLPRNET" segment balls --data data/val_mixed --model "$FIRST_ONNX" --out "$BALLS/balls_val.npz" \
+    --threads 2 --no-progress > "$BALLS/balls_val.json"
+fi
+
+if has segment; then
+  if [[ -n "${RESUME:-}" ]]; then
+    seg=(--resume)
+  else
+    seg=(--config "$SEGMENT_CONFIG")
+  fi
+  "$SLPRNET" segment train --train "$BALLS/balls_train.npz" --val "$BALLS/balls_val.npz" --out "$SEGMENT_RUN" \
+    --threads 2 --quiet "${seg[@]}" > "$SEGMENT_RUN.summary.json"
+  rm -rf "$SEGMENT_MODEL" && mkdir -p "$SEGMENT_MODEL"
+  cp "$FIRST_ONNX" "$SEGMENT_MODEL/slprnet.onnx"
+  cp "$(dirname "$FIRST_ONNX")/slprnet_rotation.onnx" "$SEGMENT_MODEL/"
+  "$SLPRNET" segment export --checkpoint "$SEGMENT_RUN/checkpoints/last.pt" --model "$SEGMENT_MODEL/slprnet.onnx" \
+    --check-balls "$BALLS/balls_val.npz" --version "$VERSION" > "$SEGMENT_MODEL/segment_export.json"
+fi
+if [[ -f "$SEGMENT_MODEL/slprnet_segment.onnx" ]]; then
+  CROPS_ONNX="$SEGMENT_MODEL/slprnet.onnx"
+else
+  CROPS_ONNX="$FIRST_ONNX"
+fi
+
 if has crops; then
   mkdir -p "$CROPS"
-  "$SLPRNET" rotation crops --data data/train_mixed --data data/train_single --model "$FIRST_ONNX" \
+  "$SLPRNET" rotation crops --data data/train_mixed --data data/train_single --model "$CROPS_ONNX" \
     --out "$CROPS/crops_train.npz" --threads 2 > "$CROPS/crops_train.json"
-  "$SLPRNET" rotation crops --data data/val_mixed --model "$FIRST_ONNX" --out "$CROPS/crops_val.npz" \
+  "$SLPRNET" rotation crops --data data/val_mixed --model "$CROPS_ONNX" --out "$CROPS/crops_val.npz" \
     --threads 2 > "$CROPS/crops_val.json"
 fi
 
@@ -153,20 +200,33 @@ if has rotation; then
 fi
 
 if has export; then
-  # Export to a staging folder first: the shipped files are replaced only once both checks passed.
+  # Export to a staging folder first: the shipped files are replaced only once every check passed.
+  # KEEP_FIRST=1 keeps the shipped first stage (its file and its card sections) and exports the later
+  # stages beside a copy of it.
   STAGING=runs/export-staging
   rm -rf "$STAGING" && mkdir -p "$STAGING"
-  "$SLPRNET" export --checkpoint "$FIRST" --out "$STAGING/slprnet.onnx" --version "$VERSION" \
-    --check-data data/test_single --train-data "$TRAIN_DATA" --threads 2 --overwrite --rtol "$RTOL" \
-    --weights-out "$STAGING/slprnet.pt"
+  if [[ -n "${KEEP_FIRST:-}" ]]; then
+    cp "$ART/slprnet.onnx" "$STAGING/"
+    shipped=()
+  else
+    "$SLPRNET" export --checkpoint "$FIRST" --out "$STAGING/slprnet.onnx" --version "$VERSION" \
+      --check-data data/test_single --train-data "$TRAIN_DATA" --threads 2 --overwrite --rtol "$RTOL" \
+      --weights-out "$STAGING/slprnet.pt"
+    shipped=("$STAGING/slprnet.onnx" "$STAGING/slprnet.pt")
+  fi
   if [[ -f "$STAGE_RUN/checkpoints/last.pt" ]]; then
     "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$STAGING/slprnet.onnx" \
       --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite > "$STAGING/rotation_export.json"
-    cp "$STAGING/slprnet_rotation.onnx" "$ART/"
+    shipped+=("$STAGING/slprnet_rotation.onnx")
   fi
-  # The model's calibration was fitted behind the first stage being replaced: it goes with it.
+  if [[ -f "$SEGMENT_RUN/checkpoints/last.pt" ]]; then
+    "$SLPRNET" segment export --checkpoint "$SEGMENT_RUN/checkpoints/last.pt" --model "$STAGING/slprnet.onnx" \
+      --check-balls "$BALLS/balls_val.npz" --version "$VERSION" --overwrite > "$STAGING/segment_export.json"
+    shipped+=("$STAGING/slprnet_segment.onnx")
+  fi
+  # The model's calibration was fitted behind the stages being replaced: it goes with them.
   rm -f "$ART/slprnet_calibration.json"
-  cp "$STAGING/slprnet.onnx" "$STAGING/slprnet.pt" "$ART/"
+  cp "${shipped[@]}" "$ART/"
 fi
 
 if has calibrate; then
@@ -175,6 +235,11 @@ if has calibrate; then
 fi
 
 if has eval; then
+  # The segment stage beside the model first (its card section too): the evaluations run with it.
+  if [[ -f "$SEGMENT_RUN/checkpoints/last.pt" ]]; then
+    "$SLPRNET" segment export --checkpoint "$SEGMENT_RUN/checkpoints/last.pt" --model "$ART/slprnet.onnx" \
+      --check-balls "$BALLS/balls_val.npz" --version "$VERSION" --overwrite > /dev/null
+  fi
   # Every bin of each split (50 single-class, 30 mixed) unless LIMIT says fewer.
   for split in test_single test_mixed cell_test_mixed; do
     "$SLPRNET" eval --model "$ART/slprnet.onnx" --data "data/$split" --out "$REPORTS/slprnet_$split" \
@@ -188,11 +253,15 @@ if has eval; then
     --data data/test_mixed --out "$REPORTS/rotation_stage/report.json" > /dev/null
   # The card: the first stage's sections with the single-class split's metrics (Siléane style, one object
   # per bin), then the rotation stage's section with its error per class and both splits' AP.
-  summary=()
-  if [[ -f "$RUN.summary.json" && "$FIRST" == "$RUN/checkpoints/last.pt" ]]; then summary=(--train-summary "$RUN.summary.json"); fi
-  "$SLPRNET" export --checkpoint "$FIRST" --out "$ART/slprnet.onnx" --version "$VERSION" \
-    --check-data data/test_single --train-data "$TRAIN_DATA" --threads 2 --overwrite --rtol "$RTOL" \
-    --eval-report "$REPORTS/slprnet_test_single/report.json" "${summary[@]}" --weights-out "$ART/slprnet.pt"
+  # KEEP_FIRST=1 leaves the first stage's file and its sections of the card as they are (a model whose
+  # later stages changed, the first stage's training run no longer at hand).
+  if [[ -z "${KEEP_FIRST:-}" ]]; then
+    summary=()
+    if [[ -f "$RUN.summary.json" && "$FIRST" == "$RUN/checkpoints/last.pt" ]]; then summary=(--train-summary "$RUN.summary.json"); fi
+    "$SLPRNET" export --checkpoint "$FIRST" --out "$ART/slprnet.onnx" --version "$VERSION" \
+      --check-data data/test_single --train-data "$TRAIN_DATA" --threads 2 --overwrite --rtol "$RTOL" \
+      --eval-report "$REPORTS/slprnet_test_single/report.json" "${summary[@]}" --weights-out "$ART/slprnet.pt"
+  fi
   evals=(--eval-report "$REPORTS/slprnet_test_single/report.json" --eval-report "$REPORTS/slprnet_test_mixed/report.json"
     --eval-report "$REPORTS/slprnet_cell_test_mixed/report.json")
   if [[ -f "$STAGE_RUN/checkpoints/last.pt" ]]; then

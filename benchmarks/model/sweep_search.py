@@ -1,7 +1,8 @@
 """Pose-search settings side by side on the same bins: ``python benchmarks/model/sweep_search.py VARIANTS``.
 
 ``VARIANTS`` is a JSON object ``{"name": {field: value, ...}, ...}`` of ``IcpConfig`` and
-``PostprocessConfig`` fields (and ``"rotation_stage": false`` to ignore the model's rotation stage);
+``PostprocessConfig`` fields (and ``"rotation_stage": false`` to ignore the model's rotation stage,
+``"segment_stage": false`` its segment stage);
 ``passes`` defaults to 1 here (the cheap setting tuning runs use). Each variant runs the shipped ONNX
 model through ``slprnet.evaluation.runner.evaluate`` on the first
 ``--scenes`` bins of ``--data`` and prints one line (mean AP, AP per object, seconds per bin);
@@ -45,13 +46,16 @@ def main() -> None:
     for name, fields in variants.items():
         values = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
         stage = bool(values.pop("rotation_stage", True))
+        segments = bool(values.pop("segment_stage", True))
         post = {k: values.pop(k) for k in list(values) if k in PostprocessConfig.__dataclass_fields__}
         post.setdefault("passes", 1)
         try:
             config = PostprocessConfig(**post, icp=IcpConfig(**values))
         except (TypeError, ValueError) as exc:
             sys.exit(f"variant {name!r}: {exc}")
-        estimator = load_estimator(args.model, threads=args.threads, config=config, rotation_stage=stage)
+        estimator = load_estimator(
+            args.model, threads=args.threads, config=config, rotation_stage=stage, segment_stage=segments
+        )
         start = time.perf_counter()
         report = evaluate(SlprnetDetector(estimator), dataset, limit=args.scenes)
         row = {

@@ -283,12 +283,14 @@ class ClassInfo:
 
 @dataclasses.dataclass(frozen=True)
 class RotationStageInfo:
-    """The served model's rotation stage: its version, grid size, crop points and hypotheses per part."""
+    """The served model's rotation stage: its version, grid size, crop points and hypotheses per part, and
+    the points per ball of the segment stage that gives it each part's points (0: it has none)."""
 
     version: str
     grid_size: int
     crop_points: int
     hypotheses: int
+    segment_points: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -340,6 +342,7 @@ class ModelInfo:
                 int(data["rotation_stage"]["grid_size"]),
                 int(data["rotation_stage"]["crop_points"]),
                 int(data["rotation_stage"]["hypotheses"]),
+                int(data["rotation_stage"].get("segment_points", 0)),
             ),
             score_calibrated=bool(data.get("score_calibrated", False)),
         )
@@ -371,6 +374,7 @@ class ModelInfo:
                 int(msg.rotation_stage.grid_size),
                 int(msg.rotation_stage.crop_points),
                 int(msg.rotation_stage.hypotheses),
+                int(msg.rotation_stage.segment_points),
             )
             if msg.HasField("rotation_stage")
             else None,

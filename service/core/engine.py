@@ -210,6 +210,9 @@ class InferenceEngine:
                 "grid_size": stage.info.grid_size,
                 "crop_points": stage.info.crop_points,
                 "hypotheses": self.estimator.config.hypotheses,
+                "segment_points": 0
+                if self.estimator.segment_stage is None
+                else self.estimator.segment_stage.info.ball_points,
             },
         }
 

@@ -154,6 +154,11 @@ class RotationStageInfo(BaseModel):
     grid_size: int = Field(description="rotations of the grid the stage classifies over")
     crop_points: int = Field(description="points per instance crop")
     hypotheses: int = Field(description="hypotheses per part and class the pose search starts from")
+    segment_points: int = Field(
+        default=0,
+        description="points per ball of the segment stage, the network that gives the rotation stage each "
+        "part's points; 0: the model has none (a part's points are its cluster's)",
+    )
 
 
 class ModelInfoResponse(BaseModel):

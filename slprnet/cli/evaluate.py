@@ -36,6 +36,11 @@ def register(parser: argparse.ArgumentParser) -> None:
         help="ignore the model's rotation stage: search every part from the uniform starts",
     )
     parser.add_argument(
+        "--no-segment-stage",
+        action="store_true",
+        help="ignore the model's segment stage: the rotation stage sees the first stage's clusters",
+    )
+    parser.add_argument(
         "--no-calibration",
         action="store_true",
         help="ignore the model's score calibration: scores are the pose search's fits",
@@ -124,6 +129,7 @@ def _detector(args: argparse.Namespace) -> tuple[Detector, str | None]:
                 num_samples=args.points,
                 rotation_stage=not args.no_rotation_stage,
                 calibration=not args.no_calibration,
+                segment_stage=not args.no_segment_stage,
             )
         except (FileNotFoundError, ValueError) as exc:
             raise CliError(str(exc)) from None

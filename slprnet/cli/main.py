@@ -20,6 +20,7 @@ SUBCOMMANDS: list[tuple[str, str, str]] = [
     ("data", "slprnet.cli.data", "generate, inspect and convert synthetic bin-picking scenes"),
     ("train", "slprnet.cli.train", "train SLPRNet on generated scenes"),
     ("rotation", "slprnet.cli.rotation", "build crops for, train and export the per-instance rotation stage"),
+    ("segment", "slprnet.cli.segment", "build balls for, train and export the instance-mask stage"),
     ("eval", "slprnet.cli.evaluate", "evaluate a model or a baseline with the Siléane protocol"),
     ("fit", "slprnet.cli.fit", "one command from your part's mesh to a model folder that serves it"),
     ("calibrate", "slprnet.cli.calibrate", "fit the score calibration of a model on held-out bins"),

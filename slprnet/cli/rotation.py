@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from slprnet.cli.errors import CliError
+from slprnet.cli.stage_training import add_training_arguments
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -37,15 +38,8 @@ def register(parser: argparse.ArgumentParser) -> None:
     crops.set_defaults(handler=_crops)
 
     train = sub.add_parser("train", help="train the stage on crop files")
-    train.add_argument("--train", required=True, type=Path, action="append", help="crop file (repeatable)")
-    train.add_argument("--val", type=Path, default=None, help="validation crop file")
-    train.add_argument("--out", required=True, type=Path, help="run directory")
-    train.add_argument("--config", type=Path, default=None, help="JSON of RotationTrainConfig fields")
-    train.add_argument("--resume", action="store_true", help="continue the run in --out")
-    train.add_argument("--minutes", type=float, default=None, help="stop this invocation after M minutes")
-    train.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    add_training_arguments(train, "crop", "RotationTrainConfig")
     train.add_argument("--device", default="cpu", choices=["cpu", "cuda"], help="torch device (default cpu)")
-    train.add_argument("--quiet", action="store_true", help="no progress lines")
     train.set_defaults(handler=_train)
 
     export = sub.add_parser("export", help="export a trained stage to ONNX beside the first stage")
@@ -147,48 +141,30 @@ def _crops(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    import torch
-
+    from slprnet.cli.stage_training import run_stage_training
     from slprnet.training.rotation_crops import CropSet
     from slprnet.training.rotation_loop import (
         RotationTrainConfig,
-        load_stage_checkpoint,
+        load_rotation_checkpoint,
         train_rotation_stage,
     )
 
-    torch.set_num_threads(max(1, args.threads))
     try:
         train = CropSet.concatenate([CropSet.load(p) for p in args.train])
         val = CropSet.load(args.val) if args.val else None
-        if args.resume:
-            config = RotationTrainConfig.from_dict(
-                load_stage_checkpoint(args.out / "checkpoints" / "last.pt")["config"]
-            )
-        elif args.config:
-            config = RotationTrainConfig.from_dict(json.loads(args.config.read_text()))
-        else:
-            config = RotationTrainConfig()
     except (OSError, ValueError) as exc:
         raise CliError(str(exc)) from None
-
-    def log(record: dict[str, Any]) -> None:
-        if args.quiet:
-            return
-        line = f"step {record['step']}/{config.steps} loss {record['loss']:.3f} {record['wall_s']:.0f} s"
-        if "val" in record:
-            line += " | " + ", ".join(
-                f"{n} {v['median_deg']:.1f} deg {100 * v['within_30']:.0f}%" for n, v in record["val"].items()
-            )
-        print(line, file=sys.stderr, flush=True)
-
-    try:
-        summary = train_rotation_stage(
+    return run_stage_training(
+        args,
+        lambda data: RotationTrainConfig() if data is None else RotationTrainConfig.from_dict(data),
+        load_rotation_checkpoint,
+        lambda config, log: train_rotation_stage(
             train, val, args.out, config, args.resume, args.minutes, log, device=args.device
-        )
-    except (FileExistsError, FileNotFoundError, ValueError) as exc:
-        raise CliError(str(exc)) from None
-    print(json.dumps(summary))
-    return 0
+        ),
+        lambda val: ", ".join(
+            f"{n} {v['median_deg']:.1f} deg {100 * v['within_30']:.0f}%" for n, v in val.items()
+        ),
+    )
 
 
 def _read_json(path: Path | None) -> Any:

@@ -20,8 +20,7 @@ from slprnet.pipeline.estimator import (
     PostprocessConfig,
     Runner,
 )
-from slprnet.pipeline.loading import load_calibration, model_catalog, model_file
-from slprnet.pipeline.rotation_stage import STAGE_FILENAME, load_rotation_stage
+from slprnet.pipeline.loading import load_calibration, load_instance_stages, model_catalog, model_file
 from slprnet.scenes.shard import Scene
 
 
@@ -38,6 +37,7 @@ def load_estimator(
     num_samples: int | None = None,
     rotation_stage: bool = True,
     calibration: bool = True,
+    segment_stage: bool = True,
 ) -> PoseEstimator:
     """A :class:`PoseEstimator` for an ``.onnx`` model (onnxruntime) or a ``.pt`` checkpoint (torch).
 
@@ -62,7 +62,11 @@ def load_estimator(
         from slprnet.pipeline.loading import build_estimator, load_model
 
         loaded = load_model(
-            path, intra_op_threads=threads, rotation_stage=rotation_stage, calibration=calibration
+            path,
+            intra_op_threads=threads,
+            rotation_stage=rotation_stage,
+            calibration=calibration,
+            segment_stage=segment_stage,
         )
         catalog = model_catalog(path)
         return build_estimator(
@@ -85,11 +89,10 @@ def load_estimator(
             config_hash=str(meta["config_hash"]),
             input_roi=meta["input_roi"],
         )
-    stage = None
-    beside = path.parent / STAGE_FILENAME
-    if rotation_stage and beside.is_file():
-        # A checkpoint beside a rotation stage (the shipped slprnet.pt) is evaluated as the model it ships in.
-        stage = load_rotation_stage(beside, info.class_names, threads)
+    # A checkpoint beside the later stages (the shipped slprnet.pt) is evaluated as the model it ships in.
+    stage, segmenter = load_instance_stages(
+        path.parent, info.class_names, threads, rotation_stage, segment_stage
+    )
     scores = load_calibration(path, info.class_names) if calibration else None
     catalog = model_catalog(path)
     return PoseEstimator(
@@ -100,6 +103,7 @@ def load_estimator(
         workers=threads,
         rotation_stage=stage,
         calibration=scores,
+        segment_stage=segmenter,
     )
 
 

@@ -261,6 +261,14 @@ class PostprocessConfig:
             ``fallback_score`` and this times the part's predicted visibility (:attr:`Instance.visibility`):
             a correct pose of a half-buried part confirms about half of its visible side, so an absolute
             bar sends every buried part to the uniform search, which finds no better pose for it.
+        grow_segments: without a segment stage (or for an instance it marks too few points of), an
+            instance's segment also takes the samples of its class that no cluster claimed and that lie
+            within its reach: the part's radius about its origin plus ``segment_margin_factor``
+            (:func:`~slprnet.pipeline.rotation_stage.grow_members`). Off: the segment is its cluster's votes
+            alone. Off by default: the grown segments cover more of a bracket but the rotation stage,
+            trained on the clusters' segments, did no better on them (``docs/tuning.md``).
+        segment_margin_factor: the margin of that reach, for the error of the instance's centre (the
+            segment stage's reach has its own, in its metadata).
         icp: :class:`IcpConfig`.
     """
 
@@ -291,6 +299,8 @@ class PostprocessConfig:
     hypothesis_separation_deg: float = 20.0
     fallback_score: float = 0.5
     fallback_visibility_ratio: float = 0.8
+    grow_segments: bool = False
+    segment_margin_factor: float = 0.1
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
@@ -302,6 +312,8 @@ class PostprocessConfig:
             )
         if not 0.0 <= self.fallback_score <= 1.0:
             raise ValueError(f"fallback_score must lie in [0, 1], got {self.fallback_score}")
+        if self.segment_margin_factor < 0:
+            raise ValueError(f"segment_margin_factor must be >= 0, got {self.segment_margin_factor}")
         if self.fallback_visibility_ratio < 0:
             raise ValueError(f"fallback_visibility_ratio must be >= 0, got {self.fallback_visibility_ratio}")
         if self.alternative_choice not in ("searched", "refined"):

@@ -45,8 +45,9 @@ from slprnet.pipeline.preprocess import (
     validate_roi,
 )
 from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
-from slprnet.pipeline.rotation_stage import RotationStage, instance_segments
+from slprnet.pipeline.rotation_stage import RotationStage, grow_members, instance_segments
 from slprnet.pipeline.search import PoseSearch
+from slprnet.pipeline.segment_stage import SegmentStage
 from slprnet.pipeline.types import (
     NO_REFINEMENT,
     EstimateOptions,
@@ -134,6 +135,9 @@ class PoseEstimator:
             whose hypotheses the pose search starts from; None searches from uniform starts only.
         calibration: the model's score calibration (:mod:`~slprnet.pipeline.calibration`): searched
             instances are scored by the probability that their pose is right; None keeps the search's fit.
+        segment_stage: the network that gives each instance its points for the rotation stage
+            (:class:`~slprnet.pipeline.segment_stage.SegmentStage`); None (or an instance it finds no
+            points of) takes its cluster's votes (``config.grow_segments``).
 
     Raises:
         ValueError: an object of a model class is missing.
@@ -149,9 +153,11 @@ class PoseEstimator:
         default_roi: Any = "model",
         rotation_stage: RotationStage | None = None,
         calibration: ScoreCalibration | None = None,
+        segment_stage: SegmentStage | None = None,
     ) -> None:
         self.runner = runner
         self.rotation_stage = rotation_stage
+        self.segment_stage = segment_stage
         self.calibration = calibration
         self.model_info = model_info
         if isinstance(default_roi, str):
@@ -199,6 +205,45 @@ class PoseEstimator:
         self.search = PoseSearch(
             self.classes, self.objects, self.config, self.surfaces, self.workers, rotation_stage, calibration
         )
+
+    def _segments(
+        self,
+        cloud: SceneCloud,
+        votes: Mapping[str, np.ndarray],
+        voters: np.ndarray,
+        instances: Sequence[Instance],
+    ) -> list[np.ndarray]:
+        """Each instance's segment of the scene (the rotation stage's input; ``config.grow_segments``)."""
+        samples = voters[np.asarray(votes["sample_index"], dtype=np.int64)]
+        members = [inst.members if inst.members is not None else np.zeros(0, np.int64) for inst in instances]
+        learn = self.segment_stage is not None and self.rotation_stage is not None
+        if not (learn or self.config.grow_segments):
+            return instance_segments(cloud.points, samples, members)
+        # The parts' radii need their meshes: only read when a segment reaches by them.
+        centres = np.stack([inst.t for inst in instances])
+        diameters = [self.classes[inst.class_index - 1].diameter_m for inst in instances]
+        radii = [self.radius_m(inst.class_name) for inst in instances]
+        if self.config.grow_segments:
+            margin = self.config.segment_margin_factor
+            members = grow_members(
+                samples,
+                np.argmax(votes["class_logits"], axis=1),
+                members,
+                [inst.class_index for inst in instances],
+                centres,
+                [r + margin * d for r, d in zip(radii, diameters, strict=True)],
+            )
+        segments = instance_segments(cloud.points, samples, members)
+        if self.segment_stage is None or not learn:
+            return segments
+        learned = self.segment_stage.segments(
+            cloud.points, centres, [inst.class_index for inst in instances], diameters, radii, cloud.tree
+        )
+        return [own if own is not None else seg for own, seg in zip(learned, segments, strict=True)]
+
+    def radius_m(self, name: str) -> float:
+        """How far a point of a ``name`` part lies from its origin (its centre)."""
+        return float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
 
     @property
     def default_roi_values(self) -> list[float] | None:
@@ -305,15 +350,9 @@ class PoseEstimator:
                 max_instances=None if searched else o.max_instances,
                 min_score=0.0 if searched else o.min_score,
             )
+            scene = SceneCloud(p.full)
             if instances:
-                segments = instance_segments(
-                    p.full,
-                    voters[np.asarray(votes["sample_index"], dtype=np.int64)],
-                    [
-                        inst.members if inst.members is not None else np.zeros(0, np.int64)
-                        for inst in instances
-                    ],
-                )
+                segments = self._segments(scene, votes, voters, instances)
                 instances = [inst.replace(segment=seg) for inst, seg in zip(instances, segments, strict=True)]
             t_post = _ms(start)
             start = time.perf_counter()
@@ -328,10 +367,10 @@ class PoseEstimator:
             if searched and instances:
                 stop_at = (o.max_instances, o.min_score) if o.stop_early and o.max_instances else None
                 instances, priors = self.search.run(
-                    instances, SceneCloud(p.full), alternatives, stop_at, o.priors, stage_ms, deadline
+                    instances, scene, alternatives, stop_at, o.priors, stage_ms, deadline
                 )
             elif o.icp and instances:
-                instances = self._refine_network_poses(instances, SceneCloud(p.full))
+                instances = self._refine_network_poses(instances, scene)
             if searched:
                 instances = select_instances(instances, self.config, o.max_instances, o.min_score)
             t_icp = _ms(start) - sum(stage_ms)

@@ -2,8 +2,10 @@
 calibration.
 
 A model is a folder's ``slprnet.onnx`` (or any ``.onnx`` first stage) plus, when present,
-``slprnet_rotation.onnx`` in the same folder (:data:`~slprnet.pipeline.rotation_stage.STAGE_FILENAME`) and
-``slprnet_calibration.json`` (:data:`~slprnet.pipeline.calibration.CALIBRATION_FILENAME`);
+``slprnet_rotation.onnx`` in the same folder (:data:`~slprnet.pipeline.rotation_stage.STAGE_FILENAME`), the
+segment stage that gives it its instances' points (``slprnet_segment.onnx``,
+:data:`~slprnet.pipeline.segment_stage.SEGMENT_FILENAME`) and ``slprnet_calibration.json``
+(:data:`~slprnet.pipeline.calibration.CALIBRATION_FILENAME`);
 the service, the evaluation and the benchmarks all build their estimator here, so they see the same model.
 """
 
@@ -20,6 +22,7 @@ from slprnet.pipeline.estimator import PoseEstimator
 from slprnet.pipeline.model_info import ModelInfo
 from slprnet.pipeline.onnx_runner import ModelLoadError, OnnxRunner
 from slprnet.pipeline.rotation_stage import STAGE_FILENAME, RotationStage, load_rotation_stage
+from slprnet.pipeline.segment_stage import SEGMENT_FILENAME, SegmentStage, load_segment_stage
 
 if TYPE_CHECKING:
     from slprnet.objects.catalog import ObjectSpec
@@ -27,14 +30,15 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class LoadedModel:
-    """The two stages of one model: ``runner`` and ``info`` of the first, ``rotation_stage`` or None, and
-    the score ``calibration`` or None."""
+    """The stages of one model: ``runner`` and ``info`` of the first, ``rotation_stage`` or None, the
+    ``segment_stage`` that feeds it or None, and the score ``calibration`` or None."""
 
     path: Path
     runner: OnnxRunner
     info: ModelInfo
     rotation_stage: RotationStage | None
     calibration: ScoreCalibration | None = None
+    segment_stage: SegmentStage | None = None
 
     @property
     def rotation_stage_path(self) -> Path | None:
@@ -84,6 +88,7 @@ def load_model(
     inter_op_threads: int = 1,
     rotation_stage: bool = True,
     calibration: bool = True,
+    segment_stage: bool = True,
 ) -> LoadedModel:
     """The model at ``path`` (the first stage's ``.onnx``) with its rotation stage and score calibration
     when they lie beside it.
@@ -92,8 +97,11 @@ def load_model(
         path: the first stage's graph, or the model's folder (its ``slprnet.onnx``).
         intra_op_threads, inter_op_threads: onnxruntime threads of the first stage (the rotation stage's
             batches are small: it takes ``intra_op_threads`` too).
-        rotation_stage: load the rotation stage when present (False: the first stage alone).
+        rotation_stage: load the rotation stage and its segment stage when present (False: the first stage
+            alone).
         calibration: load the score calibration when present (False: scores are the search's fits).
+        segment_stage: load the segment stage with the rotation stage when present (False: the rotation
+            stage sees the clusters' segments).
 
     Raises:
         FileNotFoundError: no such file.
@@ -103,15 +111,41 @@ def load_model(
     model_path = model_file(path)
     runner = OnnxRunner(model_path, intra_op_threads, inter_op_threads)
     info = runner.model_info()
+    stage, segmenter = load_instance_stages(
+        model_path.parent, info.class_names, intra_op_threads, rotation_stage, segment_stage
+    )
+    scores = load_calibration(model_path, info.class_names) if calibration else None
+    return LoadedModel(model_path, runner, info, stage, scores, segmenter)
+
+
+def load_instance_stages(
+    folder: Path,
+    class_names: Sequence[str],
+    intra_op_threads: int = 1,
+    rotation_stage: bool = True,
+    segment_stage: bool = True,
+) -> tuple[RotationStage | None, SegmentStage | None]:
+    """The rotation stage in ``folder`` and the segment stage that feeds it, each None when absent (or
+    not asked for; no segment stage without a rotation stage).
+
+    Raises:
+        ModelLoadError: a stage file that cannot be used.
+    """
     stage = None
-    stage_path = model_path.parent / STAGE_FILENAME
+    stage_path = folder / STAGE_FILENAME
     if rotation_stage and stage_path.is_file():
         try:
-            stage = load_rotation_stage(stage_path, info.class_names, intra_op_threads)
+            stage = load_rotation_stage(stage_path, class_names, intra_op_threads)
         except ValueError as exc:
             raise ModelLoadError(f"rotation stage {stage_path}: {exc}") from None
-    scores = load_calibration(model_path, info.class_names) if calibration else None
-    return LoadedModel(model_path, runner, info, stage, scores)
+    segmenter = None
+    segment_path = folder / SEGMENT_FILENAME
+    if stage is not None and segment_stage and segment_path.is_file():
+        try:
+            segmenter = load_segment_stage(segment_path, class_names, intra_op_threads)
+        except ValueError as exc:
+            raise ModelLoadError(f"segment stage {segment_path}: {exc}") from None
+    return stage, segmenter
 
 
 def build_estimator(
@@ -131,4 +165,5 @@ def build_estimator(
         default_roi=default_roi,
         rotation_stage=model.rotation_stage,
         calibration=model.calibration,
+        segment_stage=model.segment_stage,
     )

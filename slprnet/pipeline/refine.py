@@ -224,12 +224,17 @@ class SceneCloud:
         self._tree: cKDTree | None = None
         self._tree_lock = threading.Lock()
 
-    def crop(self, centre: np.ndarray, radius: float) -> np.ndarray:
-        """(P, 3) scene points within ``radius`` of ``centre`` (3,)."""
+    @property
+    def tree(self) -> cKDTree:
+        """The KD-tree of :attr:`points` (built on first use)."""
         with self._tree_lock:
             if self._tree is None:
                 self._tree = cKDTree(self.points)
-        idx = self._tree.query_ball_point(np.asarray(centre, dtype=np.float64), float(radius))
+            return self._tree
+
+    def crop(self, centre: np.ndarray, radius: float) -> np.ndarray:
+        """(P, 3) scene points within ``radius`` of ``centre`` (3,)."""
+        idx = self.tree.query_ball_point(np.asarray(centre, dtype=np.float64), float(radius))
         return self.points[np.asarray(idx, dtype=np.int64)]
 
 

@@ -11,8 +11,10 @@ and the depth test ranks them (:mod:`~slprnet.pipeline.hypotheses`).
 Conventions (stated once; training, export and inference all use the functions here):
 
 - A *segment* is the instance's share of the full-resolution scene cloud: every scene point takes the
-  instance of its nearest sampled point (its cluster's votes; :func:`segment_labels`), so the segment is
-  as dense as the cloud although the first stage labels only K points.
+  instance of its nearest sampled point (its cluster's votes, grown by :func:`grow_members`;
+  :func:`segment_labels`), so the segment is as dense as the cloud although the first stage labels only K
+  points; a model with a segment stage gives it a learned mask instead
+  (:mod:`~slprnet.pipeline.segment_stage`).
 - A *crop* is a segment resampled to ``crop_points`` points (without replacement when it has enough),
   centred on the segment's centroid and divided by the class's diameter; its axes are the camera's. The
   crop's *view* is the unit direction from the camera to that centroid (a crop alone cannot tell where the
@@ -40,6 +42,7 @@ from scipy.spatial import cKDTree
 
 from slprnet.geometry.rotations import super_fibonacci_rotations
 from slprnet.geometry.symmetry import Symmetry, symmetric_angles
+from slprnet.pipeline.onnx_stage import OnnxStageNetwork
 
 INPUT_NAMES = ("crop_points", "crop_view", "crop_class")
 OUTPUT_NAME = "rotation_logits"
@@ -82,6 +85,71 @@ def segment_labels(
         return np.full(len(scene), -1, dtype=np.int64)
     _, nearest = cKDTree(samples).query(scene)
     return owner[nearest]
+
+
+def grow_members(
+    sample_points: np.ndarray,
+    sample_class: np.ndarray,
+    members: Sequence[np.ndarray],
+    instance_class: Sequence[int],
+    centres: np.ndarray,
+    reach_m: Sequence[float],
+) -> list[np.ndarray]:
+    """Each instance's samples for its segment: its cluster's votes and the unclaimed samples of its class
+    that lie on it.
+
+    Why: a cluster holds the votes that agree on a centre and were predicted visible enough; the rest of a
+    part's samples (an L bracket's other leg, whose centre votes stray) label no instance, so the segment
+    would be one leg of the L, a view that leaves the rotation ambiguous. A sample of class ``c`` that no
+    cluster claimed joins the nearest instance of class ``c`` whose centre lies within that instance's reach
+    of it (the part's radius about its origin plus a margin for the centre's error).
+
+    Args:
+        sample_points: ``(S, 3)`` the sampled points.
+        sample_class: ``(S,)`` int, each sample's predicted class (0: background).
+        members: per instance, the indices of its cluster's votes (the first instance listing an index
+            keeps it).
+        instance_class: per instance, its class.
+        centres: ``(I, 3)`` the instances' centres.
+        reach_m: per instance, the farthest a point of it lies from its centre.
+
+    Returns:
+        Per instance, ``(M_i,)`` int64 sample indices: its members first, then the samples it gained.
+    """
+    samples = np.asarray(sample_points, dtype=np.float64)
+    labels = np.asarray(sample_class, dtype=np.int64)
+    centre = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    reach = np.asarray(reach_m, dtype=np.float64)
+    classes = np.asarray(instance_class, dtype=np.int64)
+    count = len(members)
+    if samples.ndim != 2 or samples.shape[1] != 3 or labels.shape != (len(samples),):
+        raise ValueError(
+            f"sample_points must be (S, 3) and sample_class (S,), got {samples.shape} and {labels.shape}"
+        )
+    if centre.shape != (count, 3) or reach.shape != (count,) or classes.shape != (count,):
+        raise ValueError(
+            f"{count} instances need centres ({count}, 3), reach ({count},) and classes ({count},), got "
+            f"{centre.shape}, {reach.shape} and {classes.shape}"
+        )
+    out = [np.asarray(m, dtype=np.int64) for m in members]
+    if count == 0 or len(samples) == 0:
+        return out
+    claimed = np.zeros(len(samples), dtype=bool)
+    for m in out:
+        claimed[m] = True
+    free = np.flatnonzero(~claimed & (labels > 0))
+    if len(free) == 0:
+        return out
+    distance = np.linalg.norm(samples[free, None, :] - centre[None, :, :], axis=2)
+    allowed = (labels[free, None] == classes[None, :]) & (distance <= reach[None, :])
+    distance[~allowed] = np.inf
+    nearest = np.argmin(distance, axis=1)
+    reached = np.isfinite(distance[np.arange(len(free)), nearest])
+    for i in range(count):
+        gained = free[reached & (nearest == i)]
+        if len(gained):
+            out[i] = np.concatenate([out[i], gained])
+    return out
 
 
 def instance_segments(
@@ -285,50 +353,17 @@ class RotationStage:
         return out
 
 
-class OnnxRotationNetwork:
-    """The stage's ONNX graph under onnxruntime: the ``network`` of :class:`RotationStage`.
-
-    Raises:
-        FileNotFoundError: no such file.
-        ValueError: onnxruntime cannot load it, or its inputs or metadata are not the stage's.
-    """
-
-    def __init__(self, path: str | Path, intra_op_threads: int = 1, inter_op_threads: int = 1) -> None:
-        import onnxruntime as ort
-
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise FileNotFoundError(f"rotation stage not found: {self.path}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = intra_op_threads
-        options.inter_op_num_threads = inter_op_threads
-        try:
-            self.session = ort.InferenceSession(
-                str(self.path), sess_options=options, providers=["CPUExecutionProvider"]
-            )
-        except Exception as exc:  # onnxruntime raises its own, unexported exception types
-            raise ValueError(f"cannot load the rotation stage {self.path}: {exc}") from None
-        names = sorted(i.name for i in self.session.get_inputs())
-        if names != sorted(INPUT_NAMES):
-            raise ValueError(f"rotation stage {self.path} has inputs {names}, expected {sorted(INPUT_NAMES)}")
-        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
-        try:
-            self.info = RotationStageInfo.from_metadata(self.metadata)
-        except ValueError as exc:
-            raise ValueError(f"{self.path}: {exc}") from None
-
-    def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
-        feed = {
-            "crop_points": np.ascontiguousarray(points, dtype=np.float32),
-            "crop_view": np.ascontiguousarray(view, dtype=np.float32),
-            "crop_class": np.ascontiguousarray(classes, dtype=np.int64),
-        }
-        return np.asarray(self.session.run([OUTPUT_NAME], feed)[0])
+def onnx_rotation_network(path: str | Path, intra_op_threads: int = 1) -> OnnxStageNetwork[RotationStageInfo]:
+    """The stage's ONNX graph under onnxruntime: the ``network`` of the stage (FileNotFoundError: no such
+    file; ValueError: not the stage's graph)."""
+    return OnnxStageNetwork(
+        path, INPUT_NAMES, OUTPUT_NAME, "rotation stage", RotationStageInfo.from_metadata, intra_op_threads
+    )
 
 
 def load_rotation_stage(
     path: str | Path, class_names: Sequence[str], intra_op_threads: int = 1
 ) -> RotationStage:
     """The stage in an ONNX file, for a first stage with ``class_names`` (see :class:`RotationStage`)."""
-    network = OnnxRotationNetwork(path, intra_op_threads=intra_op_threads)
+    network = onnx_rotation_network(path, intra_op_threads)
     return RotationStage(network, network.info, class_names)

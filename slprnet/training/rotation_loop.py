@@ -9,18 +9,13 @@ allows several rotations is learnt as several modes rather than their average.
 Augmentation: a random turn of the crop about the camera's optical axis (points, centroid and label; the
 view direction turns with them), a fresh draw of the crop's points and sensor-like jitter.
 
-A run directory holds ``config.json``, ``metrics.jsonl`` and ``checkpoints/last.pt`` (model, optimiser,
-step, random states), written every ``checkpoint_every`` steps and at the end: ``resume=True`` continues a
-run exactly where its last checkpoint left it.
+The run directory, checkpoints and resume are :mod:`slprnet.training.stage_loop`'s.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 import os
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +29,7 @@ from slprnet.network.rotation_net import CropRotationNet
 from slprnet.network.symmetry import SymmetryTable, rotation_error
 from slprnet.pipeline.rotation_stage import rotation_grid
 from slprnet.training.rotation_crops import CropSet
+from slprnet.training.stage_loop import config_from_dict, load_stage_checkpoint, train_stage
 
 CHECKPOINT_KIND = "slprnet-rotation-stage"
 
@@ -60,12 +56,7 @@ class RotationTrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RotationTrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown rotation-stage config keys {unknown}; known: {sorted(known)}")
-        values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**values)
+        return config_from_dict(cls, data, "rotation-stage")
 
 
 def build_network(config: RotationTrainConfig, num_classes: int) -> CropRotationNet:
@@ -78,7 +69,8 @@ def symmetry_table(symmetries: list[str]) -> SymmetryTable:
     return SymmetryTable.from_symmetries([parse_symmetry(s) for s in symmetries], np.ones((c, 3)), [1.0] * c)
 
 
-def _rotations_z(angles: np.ndarray) -> np.ndarray:
+def rotations_about_z(angles: np.ndarray) -> np.ndarray:
+    """``(B, 3, 3)`` turns about the camera's optical axis by ``angles (B,)`` radians."""
     c, s = np.cos(angles), np.sin(angles)
     out = np.zeros((len(angles), 3, 3))
     out[:, 0, 0], out[:, 0, 1], out[:, 1, 0], out[:, 1, 1], out[:, 2, 2] = c, -s, s, c, 1.0
@@ -106,7 +98,7 @@ def make_batch(
         pick = rng.integers(0, s, (b, crop_points))
     pts = np.take_along_axis(stored, pick[..., None], axis=1)
     if augment:
-        turn = _rotations_z(rng.uniform(-np.pi, np.pi, b))
+        turn = rotations_about_z(rng.uniform(-np.pi, np.pi, b))
         pts = pts @ turn.transpose(0, 2, 1)
         centre = np.einsum("bij,bj->bi", turn, centre)
         R = turn @ R
@@ -188,25 +180,9 @@ def evaluate(
     return out
 
 
-def _lr(config: RotationTrainConfig, step: int) -> float:
-    warm = min(1.0, (step + 1) / max(config.warmup_steps, 1))
-    frac = min(step / max(config.steps, 1), 1.0)
-    return config.lr * warm * (0.02 + 0.98 * 0.5 * (1.0 + math.cos(math.pi * frac)))
-
-
-def save_stage_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".partial")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
-
-
-def load_stage_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+def load_rotation_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A rotation-stage checkpoint; ValueError when the file is another kind."""
-    payload = torch.load(path, map_location="cpu", weights_only=False)
-    if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
-        raise ValueError(f"{path} is not a rotation-stage checkpoint")
-    return payload
+    return load_stage_checkpoint(path, CHECKPOINT_KIND)
 
 
 def network_from_checkpoint(payload: dict[str, Any]) -> CropRotationNet:
@@ -227,73 +203,20 @@ def train_rotation_stage(
     log: Callable[[dict[str, Any]], None] | None = None,
     device: str = "cpu",
 ) -> dict[str, Any]:
-    """Train (or resume) a run; returns its summary (steps, wall time, the last evaluation).
+    """Train (or resume) a run (:func:`~slprnet.training.stage_loop.train_stage`); returns its summary.
 
     ``device`` is a torch device (``cpu``, ``cuda``); batches are made on the CPU and moved there, and
     checkpoints always load on the CPU.
     """
-    run = Path(out)
-    ckpt_path = run / "checkpoints" / "last.pt"
+    ckpt_path = Path(out) / "checkpoints" / "last.pt"
+    if resume and ckpt_path.is_file():
+        config = RotationTrainConfig.from_dict(load_rotation_checkpoint(ckpt_path)["config"])
     table = symmetry_table(train.symmetries).to(device)
     net = build_network(config, len(train.class_names)).to(device)
-    opt = torch.optim.AdamW(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    rng = np.random.default_rng(config.seed)
-    torch.manual_seed(config.seed)
-    step, wall = 0, 0.0
-    if resume:
-        if not ckpt_path.is_file():
-            raise FileNotFoundError(f"nothing to resume: {ckpt_path} does not exist")
-        payload = load_stage_checkpoint(ckpt_path)
-        if payload["class_names"] != train.class_names:
-            raise ValueError(
-                f"the run's classes {payload['class_names']} are not the crops' {train.class_names}"
-            )
-        config = RotationTrainConfig.from_dict(payload["config"])
-        net.load_state_dict(payload["model"])
-        opt.load_state_dict(payload["optimizer"])
-        for state in opt.state.values():
-            for key, value in state.items():
-                if isinstance(value, torch.Tensor):
-                    state[key] = value.to(device)
-        step, wall = int(payload["step"]), float(payload["wall_s"])
-        rng.bit_generator.state = payload["numpy_rng"]
-        torch.set_rng_state(payload["torch_rng"])
-    else:
-        if ckpt_path.exists():
-            raise FileExistsError(f"{run} already holds a run; pass resume to continue it")
-        run.mkdir(parents=True, exist_ok=True)
-    (run / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
     grid = torch.tensor(rotation_grid(config.grid_size), dtype=torch.float32, device=device)
     sigma = math.radians(config.sigma_deg)
 
-    def checkpoint() -> None:
-        save_stage_checkpoint(
-            ckpt_path,
-            {
-                "kind": CHECKPOINT_KIND,
-                "config": dataclasses.asdict(config),
-                "class_names": train.class_names,
-                "symmetries": train.symmetries,
-                "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
-                "optimizer": opt.state_dict(),
-                "step": step,
-                "wall_s": wall,
-                "numpy_rng": rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-            },
-        )
-
-    metrics = (run / "metrics.jsonl").open("a")
-    started = time.perf_counter()
-    session_start = wall
-    last: dict[str, Any] = {}
-    net.train()
-    while step < config.steps:
-        if stop_after_minutes is not None and (wall - session_start) > 60.0 * stop_after_minutes:
-            break
-        t0 = time.perf_counter()
-        for group in opt.param_groups:
-            group["lr"] = _lr(config, step)
+    def loss_of_batch(rng: np.random.Generator) -> torch.Tensor:
         idx = rng.integers(0, len(train), config.batch_size)
         batch = {
             k: v.to(device)
@@ -302,31 +225,20 @@ def train_rotation_stage(
         logits = net(batch["points"], batch["view"], batch["classes"])
         with torch.no_grad():
             target = soft_targets(grid_angles(batch["R"], batch["classes"], grid, table), sigma)
-        loss = -(target * torch.log_softmax(logits, dim=1)).sum(dim=1).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
-        step += 1
-        wall += time.perf_counter() - t0
-        record: dict[str, Any] = {"step": step, "loss": float(loss.detach()), "wall_s": round(wall, 1)}
-        if val is not None and (step % config.eval_every == 0 or step == config.steps):
-            record["val"] = evaluate(net, val, config, table)
-            last = record["val"]
-        if step % 50 == 0 or "val" in record:
-            metrics.write(json.dumps(record) + "\n")
-            metrics.flush()
-            if log is not None:
-                log(record)
-        if step % config.checkpoint_every == 0:
-            checkpoint()
-    checkpoint()
-    metrics.close()
-    return {
-        "steps": step,
-        "wall_s": round(wall, 1),
-        "session_s": round(time.perf_counter() - started, 1),
-        "train_crops": len(train),
-        "val": last,
-        "finished": step >= config.steps,
-    }
+        return -(target * torch.log_softmax(logits, dim=1)).sum(dim=1).mean()
+
+    summary = train_stage(
+        CHECKPOINT_KIND,
+        net,
+        config,
+        train.class_names,
+        out,
+        loss_of_batch,
+        None if val is None else lambda: evaluate(net, val, config, table),
+        resume=resume,
+        stop_after_minutes=stop_after_minutes,
+        log=log,
+        extra={"symmetries": train.symmetries},
+        device=device,
+    )
+    return {**summary, "train_crops": len(train)}

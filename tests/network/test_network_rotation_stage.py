@@ -3,8 +3,6 @@ training with resume, export with its parity check, and the served pipeline star
 
 from __future__ import annotations
 
-import contextlib
-import io
 import json
 import shutil
 from pathlib import Path
@@ -12,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from stage_testlib import CLASSES, generate_bins, run_cli
 
 from slprnet.cli.main import main
 from slprnet.evaluation.detectors import load_estimator
@@ -24,31 +23,19 @@ from slprnet.training.rotation_crops import CropSet
 from slprnet.training.rotation_loop import grid_angles, soft_targets, symmetry_table
 
 SHIPPED = Path(__file__).resolve().parents[2] / "model_export" / "artifacts" / "slprnet.onnx"
-CLASSES = "bunny,candlestick,gear,brick,bracket"
 TINY = {"steps": 12, "batch_size": 16, "grid_size": 256, "crop_points": 32, "eval_every": 12}
 TINY |= {"checkpoint_every": 4, "local": [16], "shape": [32], "hidden": [32], "warmup_steps": 2}
 
 
-def _cli(args: list[str]) -> tuple[int, str]:
-    out = io.StringIO()
-    with contextlib.redirect_stdout(out):
-        rc = main(args)
-    return rc, out.getvalue()
-
-
 @pytest.fixture(scope="module")
 def bins(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("bins") / "mixed"
-    args = ["data", "generate", "--out", str(out), "--scenes", "2", "--objects", CLASSES, "--mode", "mixed"]
-    args += ["--preset", "hard", "--min-objects", "8", "--max-objects", "10", "--seed", "5", "--no-progress"]
-    assert main(args) == 0
-    return out
+    return generate_bins(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
 def crops(bins: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("crops") / "crops.npz"
-    rc, out = _cli(["rotation", "crops", "--data", str(bins), "--model", str(SHIPPED), "--out", str(path)])
+    rc, out = run_cli(["rotation", "crops", "--data", str(bins), "--model", str(SHIPPED), "--out", str(path)])
     assert rc == 0
     summary = json.loads(out)
     assert summary["true"] > 0 and summary["predicted"] > 0, summary
@@ -105,9 +92,9 @@ def test_train_resume_export_and_serve(crops: Path, bins: Path, tmp_path: Path) 
     run = tmp_path / "run"
     base = ["rotation", "train", "--train", str(crops), "--val", str(crops), "--out", str(run), "--quiet"]
     # Half the schedule, then the rest with --resume: the run ends where one uninterrupted run ends.
-    rc, out = _cli([*base, "--config", str(config), "--minutes", "0"])
+    rc, out = run_cli([*base, "--config", str(config), "--minutes", "0"])
     assert rc == 0 and json.loads(out)["steps"] >= 1 and not json.loads(out)["finished"]
-    rc, out = _cli([*base, "--resume"])
+    rc, out = run_cli([*base, "--resume"])
     summary = json.loads(out)
     assert rc == 0 and summary["finished"] and summary["steps"] == TINY["steps"]
     assert set(summary["val"]) <= set(CLASSES.split(","))
@@ -119,7 +106,7 @@ def test_train_resume_export_and_serve(crops: Path, bins: Path, tmp_path: Path) 
     shutil.copy(SHIPPED, model)
     export = ["rotation", "export", "--checkpoint", str(run / "checkpoints" / "last.pt")]
     export += ["--model", str(model), "--check-crops", str(crops)]
-    rc, out = _cli(export)
+    rc, out = run_cli(export)
     record = json.loads(out)
     assert rc == 0 and record["parity"]["top1_agreement"] >= 0.995
     assert (model.parent / STAGE_FILENAME).is_file()

@@ -107,6 +107,23 @@ def same_detections(a: list[dict], b: list[dict]) -> bool:
     )
 
 
+def test_the_shipped_models_stages_are_reported_alike_over_http_and_grpc(model_server) -> None:
+    """The rotation stage and the segment stage feeding it are one model: GET /v1/models and gRPC's
+    GetModelInfo describe them the same way."""
+    http = httpx.get(f"{model_server.url}/v1/models", timeout=10).json()
+    stage = http["rotation_stage"]
+    assert stage is not None and stage["segment_points"] > 0 and stage["crop_points"] > 0
+    channel, stub = grpc_stub(model_server.grpc_target)
+    with channel:
+        info = stub.GetModelInfo(pb.GetModelInfoRequest(), timeout=10).rotation_stage
+    assert (info.grid_size, info.crop_points, info.hypotheses, info.segment_points) == (
+        stage["grid_size"],
+        stage["crop_points"],
+        stage["hypotheses"],
+        stage["segment_points"],
+    )
+
+
 def test_http_every_encoding_matches_ground_truth(model_server, scenes, catalog) -> None:
     scene = scenes[0]
     pts = full_cloud(scene)

@@ -271,13 +271,15 @@ class ModelInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., units: _Optional[str] = ..., n_points: _Optional[int] = ..., k: _Optional[int] = ..., config_hash: _Optional[str] = ..., classes: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., default_roi: _Optional[_Union[Box, _Mapping]] = ..., rotation_stage: _Optional[_Union[RotationStage, _Mapping]] = ..., score_calibrated: _Optional[bool] = ...) -> None: ...
 
 class RotationStage(_message.Message):
-    __slots__ = ("version", "grid_size", "crop_points", "hypotheses")
+    __slots__ = ("version", "grid_size", "crop_points", "hypotheses", "segment_points")
     VERSION_FIELD_NUMBER: _ClassVar[int]
     GRID_SIZE_FIELD_NUMBER: _ClassVar[int]
     CROP_POINTS_FIELD_NUMBER: _ClassVar[int]
     HYPOTHESES_FIELD_NUMBER: _ClassVar[int]
+    SEGMENT_POINTS_FIELD_NUMBER: _ClassVar[int]
     version: str
     grid_size: int
     crop_points: int
     hypotheses: int
-    def __init__(self, version: _Optional[str] = ..., grid_size: _Optional[int] = ..., crop_points: _Optional[int] = ..., hypotheses: _Optional[int] = ...) -> None: ...
+    segment_points: int
+    def __init__(self, version: _Optional[str] = ..., grid_size: _Optional[int] = ..., crop_points: _Optional[int] = ..., hypotheses: _Optional[int] = ..., segment_points: _Optional[int] = ...) -> None: ...

@@ -1,0 +1,100 @@
+"""The segment stage's inference side and the grown segments of the clusters: which scene points an
+instance gets for the rotation stage."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from slprnet.pipeline.rotation_stage import grow_members
+from slprnet.pipeline.segment_stage import (
+    SegmentStage,
+    SegmentStageInfo,
+    ball_indices,
+    ball_input,
+)
+
+
+def test_unclaimed_samples_of_the_class_join_the_nearest_instance_in_reach() -> None:
+    samples = np.array(
+        [
+            [0.00, 0, 0],  # member of instance 0
+            [0.03, 0, 0],  # free, class 1, nearest instance 0: joins it
+            [0.09, 0, 0],  # free, class 1, nearest instance 1: joins it
+            [0.05, 0, 0],  # free, class 2: another class, joins nobody
+            [0.50, 0, 0],  # free, class 1, out of every reach
+            [0.00, 0.01, 0],  # background
+        ]
+    )
+    classes = np.array([1, 1, 1, 2, 1, 0])
+    members = [np.array([0]), np.zeros(0, dtype=np.int64)]
+    centres = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    out = grow_members(samples, classes, members, [1, 1], centres, [0.06, 0.06])
+    assert out[0].tolist() == [0, 1]
+    assert out[1].tolist() == [2]
+    # A member is never moved to another instance, even one whose centre is nearer.
+    out = grow_members(samples, classes, [np.array([0, 2]), np.array([1])], [1, 1], centres, [0.2, 0.2])
+    assert 2 in out[0] and 2 not in out[1]
+
+
+def test_grow_members_names_a_bad_shape() -> None:
+    with pytest.raises(ValueError, match=r"\(S, 3\)"):
+        grow_members(np.zeros((4, 2)), np.zeros(4), [], [], np.zeros((0, 3)), [])
+    with pytest.raises(ValueError, match="2 instances"):
+        grow_members(np.zeros((4, 3)), np.zeros(4), [np.zeros(0), np.zeros(0)], [1], np.zeros((2, 3)), [1, 1])
+
+
+def test_a_ball_is_centred_on_the_instance_scaled_and_looks_along_its_ray() -> None:
+    rng = np.random.default_rng(0)
+    centre = np.array([0.1, -0.05, 0.8])
+    points = centre + rng.normal(0.0, 0.02, (300, 3))
+    local, view, pick = ball_input(points, centre, 0.1, 128, np.random.default_rng(1))
+    assert local.shape == (128, 3) and local.dtype == np.float32 and len(set(pick.tolist())) == 128
+    np.testing.assert_allclose(local, (points[pick] - centre) / 0.1, atol=1e-6)
+    np.testing.assert_allclose(view, centre / np.linalg.norm(centre), atol=1e-6)
+    # Fewer points than P: drawn with replacement.
+    _, _, pick = ball_input(points[:10], centre, 0.1, 64, np.random.default_rng(1))
+    assert len(pick) == 64 and pick.max() < 10
+    with pytest.raises(ValueError, match=r"\(B, 3\)"):
+        ball_input(np.zeros((0, 3)), centre, 0.1, 8, rng)
+    with pytest.raises(ValueError, match="diameter_m"):
+        ball_input(points, centre, 0.0, 8, rng)
+    tree = cKDTree(points)
+    idx = ball_indices(tree, centre, 0.03)
+    assert (np.linalg.norm(points[idx] - centre, axis=1) <= 0.03).all()
+    assert (np.linalg.norm(np.delete(points, idx, axis=0) - centre, axis=1) > 0.03).all()
+
+
+class _NearCentreMask:
+    """A stand-in network: marks the ball points within 0.25 diameters of the ball's centre."""
+
+    def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        return 0.25 - np.linalg.norm(points, axis=2)
+
+
+def test_segments_are_the_marked_points_of_each_ball_at_full_resolution() -> None:
+    rng = np.random.default_rng(3)
+    a, b = np.array([0.0, 0.0, 0.7]), np.array([0.3, 0.0, 0.7])
+    scene = np.concatenate([a + rng.uniform(-0.05, 0.05, (4000, 3)), b + rng.uniform(-0.05, 0.05, (4000, 3))])
+    info = SegmentStageInfo(("bunny", "gear"), ball_points=256, margin_factor=0.1)
+    stage = SegmentStage(_NearCentreMask(), info, ["gear", "bunny"])
+    far = np.array([2.0, 2.0, 2.0])
+    out = stage.segments(scene, np.stack([a, b, far]), [1, 2, 1], [0.1, 0.1, 0.1], [0.05, 0.05, 0.05])
+    for seg, centre in zip(out[:2], (a, b), strict=True):
+        # Every scene point of the marked region (~260 of the 8000), not only the ~20 of the 256 drawn.
+        assert seg is not None and len(seg) > 150
+        # Labels carry over by nearest drawn point: the edge moves by about their spacing (~0.016).
+        assert np.linalg.norm(seg - centre, axis=1).max() < 0.025 + 0.02
+    assert out[2] is None  # an empty ball
+
+
+def test_segment_stage_refuses_unknown_classes_and_reads_its_metadata() -> None:
+    info = SegmentStageInfo(("bunny",), 256, 0.1, "1.0")
+    assert SegmentStageInfo.from_metadata(info.metadata()) == info
+    with pytest.raises(ValueError, match="not on \\['gear'\\]"):
+        SegmentStage(_NearCentreMask(), info, ["bunny", "gear"])
+    with pytest.raises(ValueError, match="lacks 'ball_points'"):
+        SegmentStageInfo.from_metadata({"class_names": '["bunny"]', "margin_factor": "0.1"})
+    with pytest.raises(ValueError, match="malformed"):
+        SegmentStageInfo.from_metadata({"class_names": "[", "ball_points": "8", "margin_factor": "0.1"})
