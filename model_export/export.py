@@ -327,9 +327,7 @@ def write_verified(
             card["rotation_stage"] = carried
         segment = carried_section(card_target, target.parent, "segment_stage")
         if segment is not None:
-            card["segment_stage"] = {
-                k: v for k, v in segment.items() if k not in ("rotation_error", "evaluations")
-            }
+            card["segment_stage"] = segment
         calibration = target.parent / CALIBRATION_FILENAME
         if calibration.is_file():
             card["score_calibration"] = calibration_section(calibration)

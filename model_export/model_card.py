@@ -271,8 +271,9 @@ def carried_section(
 ) -> dict[str, Any] | None:
     """The section ``name`` (``rotation_stage``, ``segment_stage``) of the model card at ``card`` when the
     stage file it describes lies unchanged (same sha256) in ``folder``, for a first stage re-exported
-    beside the same stage; None otherwise. Its rotation error and evaluations are left out: they were
-    measured behind the first stage being replaced (:func:`refresh_card_section` measures them anew)."""
+    beside the same stage; None otherwise. The measurements it holds (the rotation error, evaluations) are
+    left out: they were measured behind the first stage being replaced (:func:`refresh_card_section`
+    measures them anew)."""
     path = Path(card)
     if not path.is_file():
         return None
@@ -285,4 +286,5 @@ def carried_section(
     stage = Path(folder) / str(section["file"])
     if not stage.is_file() or hashlib.sha256(stage.read_bytes()).hexdigest() != section.get("sha256"):
         return None
-    return {**section, "rotation_error": None, "evaluations": []}
+    measured: dict[str, Any] = {"rotation_error": None, "evaluations": []}
+    return {**section, **{k: v for k, v in measured.items() if k in section}}

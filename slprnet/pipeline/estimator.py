@@ -199,6 +199,7 @@ class PoseEstimator:
                 )
             )
         self.surfaces = SurfaceCache(self.config.icp.model_points, seed=0)
+        self._radii: dict[str, float] = {}
         self.workers = WorkerPool(workers)
         if calibration is not None:
             calibration.check_classes(model_info.class_names)
@@ -216,8 +217,9 @@ class PoseEstimator:
         """Each instance's segment of the scene (the rotation stage's input; ``config.grow_segments``)."""
         samples = voters[np.asarray(votes["sample_index"], dtype=np.int64)]
         members = [inst.members if inst.members is not None else np.zeros(0, np.int64) for inst in instances]
-        learn = self.segment_stage is not None and self.rotation_stage is not None
-        if not (learn or self.config.grow_segments):
+        # The segment stage only feeds the rotation stage.
+        learned_by = self.segment_stage if self.rotation_stage is not None else None
+        if learned_by is None and not self.config.grow_segments:
             return instance_segments(cloud.points, samples, members)
         # The parts' radii need their meshes: only read when a segment reaches by them.
         centres = np.stack([inst.t for inst in instances])
@@ -234,16 +236,20 @@ class PoseEstimator:
                 [r + margin * d for r, d in zip(radii, diameters, strict=True)],
             )
         segments = instance_segments(cloud.points, samples, members)
-        if self.segment_stage is None or not learn:
+        if learned_by is None:
             return segments
-        learned = self.segment_stage.segments(
+        learned = learned_by.segments(
             cloud.points, centres, [inst.class_index for inst in instances], diameters, radii, cloud.tree
         )
         return [own if own is not None else seg for own, seg in zip(learned, segments, strict=True)]
 
     def radius_m(self, name: str) -> float:
-        """How far a point of a ``name`` part lies from its origin (its centre)."""
-        return float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
+        """How far a point of a ``name`` part lies from its origin (its centre); read once per class."""
+        radius = self._radii.get(name)
+        if radius is None:
+            radius = float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
+            self._radii[name] = radius
+        return radius
 
     @property
     def default_roi_values(self) -> list[float] | None:
