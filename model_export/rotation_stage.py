@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from model_export.export import ExportError
+from model_export.errors import ExportError
 from model_export.metadata import set_metadata
 from model_export.model_card import carried_section
 from model_export.stage_export import (

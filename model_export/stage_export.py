@@ -16,7 +16,8 @@ import numpy as np
 import onnx
 import torch
 
-from model_export.export import ExportError, quiet_onnx_export
+from model_export.errors import ExportError
+from model_export.export import quiet_onnx_export
 from model_export.metadata import get_metadata
 
 OPSET = 18

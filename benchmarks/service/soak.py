@@ -36,7 +36,8 @@ import httpx
 import numpy as np
 from slprnet_client import EstimateOptions, PoseClient, PoseServiceError
 
-from slprnet.cli.bench import DEPTH_SCALE, INTRINSICS, _frame, _png, percentiles
+from slprnet.cli.bench import percentiles
+from slprnet.cli.bench_frame import DEPTH_SCALE, INTRINSICS, encode_png, render_bin
 from slprnet.geometry.camera import CameraIntrinsics, depth_to_points
 
 PICK = EstimateOptions(max_instances=1, min_score=0.5, stop_early=True)
@@ -67,8 +68,8 @@ def outcome(exc: PoseServiceError) -> str:
 
 class Soak:
     def __init__(self, http: str, grpc: str, seed: int) -> None:
-        depth, self.parts = _frame(CLASSES, 20, seed)
-        self.png = _png(depth)
+        depth, self.parts = render_bin(CLASSES, 20, seed)
+        self.png = encode_png(depth)
         camera = CameraIntrinsics(**{k: INTRINSICS[k] for k in ("width", "height", "fx", "fy", "cx", "cy")})
         self.points = depth_to_points(depth, camera, DEPTH_SCALE).astype(np.float32)
         self.http, self.grpc = http, grpc

@@ -37,14 +37,9 @@ from typing import Any
 
 import numpy as np
 
+from slprnet.cli.bench_frame import DEPTH_SCALE, HEIGHT, INTRINSICS, WIDTH, encode_png, render_bin
 from slprnet.cli.errors import CliError
 from slprnet.pipeline.types import MAX_PASSES
-
-WIDTH, HEIGHT = 640, 480
-FX = FY = 554.0  # ~60 degrees horizontal field of view
-CX, CY = 319.5, 239.5
-DEPTH_SCALE = 0.0001
-INTRINSICS = {"fx": FX, "fy": FY, "cx": CX, "cy": CY, "width": WIDTH, "height": HEIGHT}
 
 
 def register(parser: argparse.ArgumentParser) -> None:
@@ -108,48 +103,6 @@ def percentiles(ms: list[float]) -> dict[str, float]:
         "max": float(a.max()),
         "mean": float(a.mean()),
     }
-
-
-def _frame(classes: list[str], n_objects: int, seed: int) -> tuple[np.ndarray, int]:
-    """A rendered bin: (depth (480, 640) uint16 in DEPTH_SCALE units, number of parts)."""
-    from slprnet.objects.catalog import load_catalog
-    from slprnet.scenes.camera import CameraIntrinsics
-    from slprnet.scenes.generator import SceneGenerator
-    from slprnet.scenes.presets import apply_preset
-    from slprnet.scenes.scene_object import SceneObject
-
-    catalog = load_catalog()
-    objects = [SceneObject.from_spec(catalog.get(name)) for name in classes]
-    intrinsics = CameraIntrinsics(width=WIDTH, height=HEIGHT, fx=FX, fy=FY, cx=CX, cy=CY)
-    # The hard preset: a pile in the bin, the distribution the shipped model was trained on (on the easy
-    # preset's flat, spread-out parts it proposes other instances, and the timing would not be the real one).
-    config = apply_preset(
-        "hard",
-        objects,
-        {
-            "min_objects": n_objects,
-            "max_objects": n_objects,
-            "intrinsics": intrinsics,
-            "depth_scale": DEPTH_SCALE,
-            "mode": "mixed" if len(objects) > 1 else "single",
-        },
-    )
-    generator = SceneGenerator(objects, config, nthreads=1)
-    try:
-        scene = generator.generate(0, seed)
-    finally:
-        generator.close()
-    return scene["depth"], len(scene["inst_class"])
-
-
-def _png(depth: np.ndarray) -> bytes:
-    import io
-
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(depth.astype(np.uint16)).save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def _options(args: argparse.Namespace) -> Any:
@@ -357,8 +310,8 @@ def _bench(args: argparse.Namespace) -> int:
         raise CliError(f"GET /v1/models answered {exc.status}: {exc.detail[:300]}") from None
     model = {"name": info.name, "version": info.version}
     classes = info.class_names
-    depth, n_parts = _frame(classes, args.objects, args.seed)
-    png = _png(depth)
+    depth, n_parts = render_bin(classes, args.objects, args.seed)
+    png = encode_png(depth)
     clients = _Clients(args, png, options)
     try:
         results: dict[str, Any] = {

@@ -143,7 +143,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _parity_only(args: argparse.Namespace) -> int:
-    from model_export.export import ExportError, load_exportable
+    from model_export.errors import ExportError
+    from model_export.export import load_exportable
     from model_export.parity import check_parity
     from slprnet.pipeline.onnx_runner import ModelLoadError
 
@@ -172,7 +173,8 @@ def _parity_only(args: argparse.Namespace) -> int:
 
 
 def _export(args: argparse.Namespace) -> int:
-    from model_export.export import ExportError, ParityError, export_checkpoint
+    from model_export.errors import ExportError, ParityError
+    from model_export.export import export_checkpoint
     from model_export.model_card import dataset_summary, eval_metrics, training_summary
 
     tolerance = _tolerance(args)

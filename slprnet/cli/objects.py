@@ -219,6 +219,7 @@ def _add(args: argparse.Namespace) -> int:
     from slprnet.geometry.inertia import diameter
     from slprnet.geometry.symmetry import parse_symmetry
     from slprnet.objects.catalog import SHIPPED_DIR, read_object_dir, user_objects_dir
+    from slprnet.objects.object_dir import object_metadata, write_object_dir
     from slprnet.objects.prepare import (
         MeshError,
         canonicalize,
@@ -226,9 +227,7 @@ def _add(args: argparse.Namespace) -> int:
         check_source_file,
         decimate,
         load_source_mesh,
-        object_metadata,
         symmetry_residual,
-        write_object_dir,
     )
 
     try:

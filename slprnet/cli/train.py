@@ -117,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
     from slprnet.network.checkpoint import CheckpointError, load_checkpoint
     from slprnet.training.config import TrainConfig, load_config
     from slprnet.training.data import ClassInfo, ShardSource
-    from slprnet.training.loop import TrainError, train
+    from slprnet.training.loop import train
+    from slprnet.training.run_start import TrainError
 
     if args.max_steps is not None and args.max_steps < 1:
         raise CliError(f"--max-steps must be >= 1, got {args.max_steps}")

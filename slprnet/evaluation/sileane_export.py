@@ -28,7 +28,8 @@ import numpy as np
 
 from slprnet.evaluation.runner import Detection
 from slprnet.geometry.transforms import invert_transform
-from slprnet.scenes.shard import Dataset, write_json_atomic
+from slprnet.scenes.shard import Dataset
+from slprnet.scenes.shard_writer import write_json_atomic
 from slprnet.scenes.sileane import export_sileane, read_camera_params
 
 __all__ = ["SILEANE_DIR", "export_results", "read_results"]

@@ -6,6 +6,7 @@ Submodules, each stating its conventions once in its docstring:
   ``R = Rx(a) @ Ry(b) @ Rz(c)``, axis-angle, random rotations, projection onto SO(3);
 - :mod:`~slprnet.geometry.transforms`: 4x4 row-major rigid transforms, ``p' = R @ p + t``;
 - :mod:`~slprnet.geometry.symmetry`: :class:`Symmetry` and its spec strings (``"revolution:z:flip"`` ...);
+- :mod:`~slprnet.geometry.rotation_groups`: the finite rotation groups under it (cyclic, dihedral, box);
 - :mod:`~slprnet.geometry.pose_distance`: the Brégier et al. (2018) pose distance;
 - :mod:`~slprnet.geometry.inertia`: surface inertial frame (centroid, principal axes, ``Lambda``) and the
   smallest bounding sphere / diameter.

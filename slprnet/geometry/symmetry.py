@@ -28,6 +28,9 @@ Spec strings (``parse_symmetry`` / ``Symmetry.to_spec``), case-insensitive, ``<a
 =====================  ====================================================================
 
 ``dihedral:<ax>:2`` is the same group as ``box`` and parses to it (``to_spec`` gives ``box``).
+
+The group algebra underneath (the named groups, membership and closure checks) is in
+:mod:`slprnet.geometry.rotation_groups`.
 """
 
 from __future__ import annotations
@@ -38,136 +41,34 @@ from typing import Any, Literal, cast, get_args
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial.distance import cdist
 
-from slprnet.geometry.rotations import (
-    FloatArray,
-    _as_float_array,
-    axis_angle_to_matrix,
-    geodesic_angle,
-    matrix_to_axis_angle,
-    project_to_rotation,
+from slprnet.geometry.rotation_groups import (
+    AXIS_NAMES,
+    GROUP_TOL,
+    box_group,
+    canonical_sign,
+    check_group,
+    check_rotations,
+    coordinate_axis,
+    cyclic_group,
+    dihedral_group,
+    highest_order_axis,
+    orthogonal_unit,
+    reverses_axis,
+    same_rotation_set,
+    turn,
 )
+from slprnet.geometry.rotations import FloatArray, _as_float_array, geodesic_angle, project_to_rotation
 
 __all__ = ["Symmetry", "SymmetryKind", "parse_symmetry", "rotation_error_deg", "symmetric_angles"]
 
 SymmetryKind = Literal["none", "finite", "revolution"]
 _KINDS: tuple[str, ...] = get_args(SymmetryKind)
 
-_AXIS_NAMES = ("x", "y", "z")
-_NEXT_AXIS = {"x": "y", "y": "z", "z": "x"}
 _SPEC_GRAMMAR = (
     "'none', 'box', 'revolution:<ax>', 'revolution:<ax>:flip', 'cyclic:<ax>:<N>' or 'dihedral:<ax>:<N>' "
     "with <ax> in x, y, z and integer N >= 2"
 )
-# Frobenius tolerance for "same rotation" and "is a rotation"; loose enough for matrices stored in JSON
-# with ~7 significant digits, far below the distance between distinct elements of any practical group.
-_TOL = 1e-5
-
-
-def _unit(name: str) -> FloatArray:
-    vec = np.zeros(3)
-    vec[_AXIS_NAMES.index(name)] = 1.0
-    return vec
-
-
-def _turn(axis: FloatArray, angle: float) -> FloatArray:
-    return axis_angle_to_matrix(np.asarray(axis, dtype=np.float64) * angle)
-
-
-def _orthogonal_unit(axis: FloatArray) -> FloatArray:
-    """The flip axis used for ``axis``: the next coordinate axis for x, y, z, otherwise any orthogonal one."""
-    for name in _AXIS_NAMES:
-        if np.allclose(np.abs(axis), _unit(name), atol=1e-12):
-            return _unit(_NEXT_AXIS[name])
-    helper = _unit(_AXIS_NAMES[int(np.argmin(np.abs(axis)))])
-    perp = np.cross(axis, helper)
-    return perp / np.linalg.norm(perp)
-
-
-def _canonical_sign(axis: FloatArray) -> FloatArray:
-    """``axis`` or ``-axis``, whichever has its largest-magnitude component positive."""
-    return axis if axis[int(np.argmax(np.abs(axis)))] >= 0 else -axis
-
-
-def _cyclic(axis: FloatArray, n: int) -> FloatArray:
-    return np.stack([_turn(axis, 2.0 * np.pi * k / n) for k in range(n)])
-
-
-def _dihedral(axis: FloatArray, n: int) -> FloatArray:
-    cyc = _cyclic(axis, n)
-    flip = _turn(_orthogonal_unit(axis), np.pi)
-    return np.concatenate([cyc, cyc @ flip])
-
-
-def _box() -> FloatArray:
-    return np.stack([np.eye(3)] + [_turn(_unit(a), np.pi) for a in _AXIS_NAMES])
-
-
-def _match(query: FloatArray, group: FloatArray) -> npt.NDArray[np.intp]:
-    """Index in ``group`` (G,3,3) of each matrix of ``query`` (Q,3,3), or -1 where none is within _TOL."""
-    dist = cdist(query.reshape(-1, 9), group.reshape(-1, 9))
-    idx = np.argmin(dist, axis=1)
-    return np.where(dist[np.arange(len(query)), idx] < _TOL, idx, -1)
-
-
-def _same_set(a: FloatArray, b: FloatArray) -> bool:
-    return len(a) == len(b) and bool(np.all(_match(a, b) >= 0)) and bool(np.all(_match(b, a) >= 0))
-
-
-def _check_rotations(mats: FloatArray, name: str) -> None:
-    gram = np.swapaxes(mats, -1, -2) @ mats
-    err = np.linalg.norm(gram - np.eye(3), axis=(-2, -1))
-    bad = np.flatnonzero((err > _TOL) | (np.linalg.det(mats) <= 0))
-    if bad.size:
-        raise ValueError(
-            f"{name}[{int(bad[0])}] is not a proper rotation (orthonormal with det +1): "
-            f"{np.array2string(mats[bad[0]], precision=4)}"
-        )
-
-
-def _check_group(group: FloatArray, name: str) -> None:
-    """Identity first, no duplicates, closed under multiplication; ValueError otherwise."""
-    if np.linalg.norm(group[0] - np.eye(3)) > _TOL:
-        raise ValueError(f"{name}[0] must be the identity")
-    pair = cdist(group.reshape(-1, 9), group.reshape(-1, 9))
-    np.fill_diagonal(pair, np.inf)
-    if np.any(pair < _TOL):
-        i, j = np.argwhere(pair < _TOL)[0]
-        raise ValueError(f"{name} lists the same rotation twice (elements {i} and {j})")
-    # One row of products at a time keeps memory at G^2 even for large cyclic groups.
-    for i in range(len(group)):
-        missing = np.flatnonzero(_match(group[i] @ group, group) < 0)
-        if missing.size:
-            raise ValueError(
-                f"{name} is not closed under multiplication: element {i} @ element {int(missing[0])} "
-                "is not in the group"
-            )
-
-
-def _highest_order_axis(group: FloatArray) -> FloatArray:
-    """Unique axis of highest rotational order of a finite group, or zeros when several axes tie."""
-    axes: list[FloatArray] = []
-    counts: list[int] = []
-    for vec in matrix_to_axis_angle(group[1:]):
-        u = _canonical_sign(vec / np.linalg.norm(vec))
-        for k, known in enumerate(axes):
-            if abs(float(known @ u)) > 1.0 - 1e-8:
-                counts[k] += 1
-                break
-        else:
-            axes.append(u)
-            counts.append(1)
-    if not axes:
-        return np.zeros(3)
-    best = max(counts)
-    if counts.count(best) > 1:
-        return np.zeros(3)
-    return axes[counts.index(best)]
-
-
-def _reverses(group: FloatArray, axis: FloatArray) -> bool:
-    return bool(np.any(np.linalg.norm(group @ axis + axis, axis=-1) < _TOL))
 
 
 def _readonly(array: FloatArray) -> FloatArray:
@@ -208,10 +109,10 @@ class Symmetry:
         if not isinstance(self.flip, bool | np.bool_):
             raise ValueError(f"flip must be a bool, got {self.flip!r}")
         flip = bool(self.flip)
-        _check_rotations(group, "group")
+        check_rotations(group, "group")
         # Store exact rotations so products in distances and canonicalisation stay orthonormal.
         group = project_to_rotation(group)
-        _check_group(group, "group")
+        check_group(group, "group")
 
         norm = float(np.linalg.norm(axis))
         if norm > 1e-12:
@@ -230,16 +131,16 @@ class Symmetry:
                     f"kind 'revolution' takes group [I] without flip or [I, F] with flip, got {len(group)} "
                     f"elements with flip={flip}"
                 )
-            if flip and not _reverses(group[1:], axis):
+            if flip and not reverses_axis(group[1:], axis):
                 raise ValueError("the flip of a revolution symmetry must map axis to -axis")
         else:
             if len(group) < 2:
                 raise ValueError("kind 'finite' needs at least 2 elements; use Symmetry.none()")
             if norm > 1e-12:
-                fixes = np.linalg.norm(group[1:] @ axis - axis, axis=-1) < _TOL
+                fixes = np.linalg.norm(group[1:] @ axis - axis, axis=-1) < GROUP_TOL
                 if not np.any(fixes):
                     raise ValueError("axis of a finite symmetry must be the axis of one of its rotations")
-                if flip != _reverses(group, axis):
+                if flip != reverses_axis(group, axis):
                     does = "does not reverse" if flip else "reverses"
                     raise ValueError(f"flip={flip} contradicts the group, which {does} axis")
             elif flip:
@@ -263,10 +164,10 @@ class Symmetry:
         norm = float(np.linalg.norm(vec)) if vec.shape == (3,) else 0.0
         if vec.shape != (3,) or norm < 1e-12:
             raise ValueError(f"axis must be a nonzero vector of shape (3,), got {np.asarray(axis).tolist()}")
-        vec = _canonical_sign(vec / norm)
+        vec = canonical_sign(vec / norm)
         group = [np.eye(3)]
         if flip:
-            group.append(_turn(_orthogonal_unit(vec), np.pi))
+            group.append(turn(orthogonal_unit(vec), np.pi))
         return cls("revolution", np.stack(group), vec, bool(flip))
 
     @classmethod
@@ -290,25 +191,25 @@ class Symmetry:
         mats = _as_float_array(np.asarray(matrices, dtype=np.float64), (3, 3), "matrices")
         if mats.ndim != 3 or len(mats) == 0:
             raise ValueError(f"matrices must have shape (G, 3, 3) with G >= 1, got {mats.shape}")
-        _check_rotations(mats, "matrices")
+        check_rotations(mats, "matrices")
         mats = project_to_rotation(mats)
-        ident = np.flatnonzero(np.linalg.norm(mats - np.eye(3), axis=(-2, -1)) < _TOL)
+        ident = np.flatnonzero(np.linalg.norm(mats - np.eye(3), axis=(-2, -1)) < GROUP_TOL)
         if ident.size == 0:
             raise ValueError("matrices must contain the identity (a symmetry group always does)")
         order = [int(ident[0])] + [i for i in range(len(mats)) if i != ident[0]]
         mats = mats[order]
-        _check_group(mats, "matrices")
+        check_group(mats, "matrices")
         if len(mats) == 1:
             return cls.none()
         if axis is None:
-            main = _highest_order_axis(mats)
+            main = highest_order_axis(mats)
         else:
             main = _as_float_array(axis, (3,), "axis")
             if main.shape != (3,):
                 raise ValueError(f"axis must have shape (3,), got {main.shape}")
             norm = float(np.linalg.norm(main))
-            main = _canonical_sign(main / norm) if norm > 1e-12 else np.zeros(3)
-        flip = bool(np.linalg.norm(main) > 0 and _reverses(mats, main))
+            main = canonical_sign(main / norm) if norm > 1e-12 else np.zeros(3)
+        flip = bool(np.linalg.norm(main) > 0 and reverses_axis(mats, main))
         return cls("finite", mats, main, flip)
 
     # -- conversions --------------------------------------------------------------------------------
@@ -323,17 +224,17 @@ class Symmetry:
         if self.kind == "none":
             return "none"
         if self.kind == "revolution":
-            for name in _AXIS_NAMES:
-                if np.allclose(np.abs(self.axis), _unit(name), atol=1e-9):
+            for name in AXIS_NAMES:
+                if np.allclose(np.abs(self.axis), coordinate_axis(name), atol=1e-9):
                     return f"revolution:{name}" + (":flip" if self.flip else "")
             raise ValueError(f"revolution about {self.axis.tolist()} has no spec string; use to_dict()")
         n = len(self.group)
-        if n == 4 and _same_set(self.group, _box()):
+        if n == 4 and same_rotation_set(self.group, box_group()):
             return "box"
-        for name in _AXIS_NAMES:
-            if _same_set(self.group, _cyclic(_unit(name), n)):
+        for name in AXIS_NAMES:
+            if same_rotation_set(self.group, cyclic_group(coordinate_axis(name), n)):
                 return f"cyclic:{name}:{n}"
-            if n % 2 == 0 and _same_set(self.group, _dihedral(_unit(name), n // 2)):
+            if n % 2 == 0 and same_rotation_set(self.group, dihedral_group(coordinate_axis(name), n // 2)):
                 return f"dihedral:{name}:{n // 2}"
         raise ValueError(f"this finite group of order {n} has no spec string; use to_dict()")
 
@@ -390,7 +291,7 @@ class Symmetry:
             self.kind == other.kind
             and self.flip == other.flip
             and bool(np.allclose(self.axis, other.axis, atol=1e-6))
-            and _same_set(self.group, other.group)
+            and same_rotation_set(self.group, other.group)
         )
 
     def __hash__(self) -> int:
@@ -419,14 +320,14 @@ def parse_symmetry(spec: str) -> Symmetry:
         return ValueError(f"invalid symmetry spec {spec!r}: {why}; expected {_SPEC_GRAMMAR}")
 
     def axis_of(token: str) -> FloatArray:
-        if token not in _AXIS_NAMES:
+        if token not in AXIS_NAMES:
             raise bad(f"axis {token!r} is not one of x, y, z")
-        return _unit(token)
+        return coordinate_axis(token)
 
     if head in ("none", "box"):
         if len(parts) != 1:
             raise bad(f"'{head}' takes no arguments")
-        return Symmetry.none() if head == "none" else Symmetry.finite(_box())
+        return Symmetry.none() if head == "none" else Symmetry.finite(box_group())
     if head == "revolution":
         if len(parts) not in (2, 3) or (len(parts) == 3 and parts[2] != "flip"):
             raise bad("use 'revolution:<ax>' or 'revolution:<ax>:flip'")
@@ -443,8 +344,8 @@ def parse_symmetry(spec: str) -> Symmetry:
             raise bad(f"N must be >= 2, got {n}")
         if head == "dihedral" and n == 2:
             # D2 about any axis is the box group; one object, one name.
-            return Symmetry.finite(_box())
-        group = _cyclic(axis, n) if head == "cyclic" else _dihedral(axis, n)
+            return Symmetry.finite(box_group())
+        group = cyclic_group(axis, n) if head == "cyclic" else dihedral_group(axis, n)
         return Symmetry.finite(group, axis=axis)
     raise bad(f"unknown kind {head!r}")
 

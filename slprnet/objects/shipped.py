@@ -35,14 +35,8 @@ import trimesh
 from slprnet.geometry.symmetry import parse_symmetry
 from slprnet.objects import procedural
 from slprnet.objects.catalog import SHIPPED_DIR, ObjectSpec, read_object_dir
-from slprnet.objects.prepare import (
-    canonicalize,
-    clean_mesh,
-    decimate,
-    object_metadata,
-    symmetry_residual,
-    write_object_dir,
-)
+from slprnet.objects.object_dir import object_metadata, write_object_dir
+from slprnet.objects.prepare import canonicalize, clean_mesh, decimate, symmetry_residual
 
 __all__ = ["MAX_FACES", "RECIPES", "Recipe", "build_object", "build_shipped", "pybullet_mesh"]
 

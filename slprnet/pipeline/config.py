@@ -49,7 +49,7 @@ class IcpConfig:
         max_translation_factor, max_rotation_deg: accept ICP only if it moved the pose less than this
             (symmetry-aware); larger moves mean it slid onto a neighbour or the bin.
         search_starts: start rotations of the multi-start pose search for an asymmetric object (fewer for
-            symmetric ones, see :func:`slprnet.pipeline.hypotheses.start_rotations`); the network's own
+            symmetric ones, see :func:`slprnet.pipeline.search_starts.start_rotations`); the network's own
             rotation is always tried too. 0 refines the network's pose only.
         search_samples: model samples used by the search (every ``model_points // search_samples``-th).
         search_distance_factors, search_iterations: rounds of point-to-point ICP (correspondence distance
@@ -73,7 +73,7 @@ class IcpConfig:
         search_offset_factor, search_offset_starts: the search also starts ``search_offset_starts``
             rotations (asymmetric count, fewer for symmetric objects as for ``search_starts``) from each of
             six centres shifted by this factor along and across the camera ray
-            (:func:`slprnet.pipeline.hypotheses.offset_centres`); all starts compete in the same rounds.
+            (:func:`slprnet.pipeline.search_starts.offset_centres`); all starts compete in the same rounds.
             0 turns it off. Why it exists: many misses are poses the depth test prefers but the search
             never reached, brackets and bricks flipped around a network centre a fraction of a diameter
             off (``benchmarks/model/search_misses.py``). Why it is off: more starts also give the depth

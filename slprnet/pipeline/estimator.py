@@ -17,6 +17,7 @@ It is safe to call from several threads at once when the runner is (onnxruntime 
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -45,9 +46,10 @@ from slprnet.pipeline.preprocess import (
     validate_roi,
 )
 from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
-from slprnet.pipeline.rotation_stage import RotationStage, grow_members, instance_segments
+from slprnet.pipeline.rotation_stage import RotationStage
 from slprnet.pipeline.search import PoseSearch
 from slprnet.pipeline.segment_stage import SegmentStage
+from slprnet.pipeline.segments import Segmenter
 from slprnet.pipeline.types import (
     NO_REFINEMENT,
     EstimateOptions,
@@ -115,6 +117,46 @@ def merge_passes(
     return merged, np.concatenate(inputs)
 
 
+def class_specs(
+    model_info: ModelInfo, objects: Mapping[str, ObjectSpec] | Sequence[ObjectSpec]
+) -> tuple[dict[str, ObjectSpec], list[ClassSpec]]:
+    """The catalog objects of the model's classes by name (index order) and their :class:`ClassSpec`
+    (see :class:`PoseEstimator`'s ``objects``); ValueError: an object is missing or its diameter invalid."""
+    by_name = dict(objects) if isinstance(objects, Mapping) else {obj.name: obj for obj in objects}
+    missing = [name for name in model_info.class_names if name not in by_name]
+    if missing:
+        raise ValueError(
+            f"no catalog object for the model classes {missing}; objects given: {sorted(by_name)}"
+        )
+    named = {name: by_name[name] for name in model_info.class_names}
+    classes: list[ClassSpec] = []
+    for index, name in enumerate(model_info.class_names, start=1):
+        obj = named[name]
+        symmetry = model_info.symmetry(index)
+        if getattr(obj, "symmetry", symmetry) != symmetry:
+            # The model's symmetry decides how its rotations are read; the catalog should agree.
+            log.warning(
+                "class %r: catalog symmetry %r differs from the model's %r; using the model's",
+                name,
+                obj.symmetry,
+                symmetry,
+            )
+        diameter = float(obj.diameter_m)
+        if not (np.isfinite(diameter) and diameter > 0):
+            raise ValueError(f"object {name!r} has an invalid diameter_m {diameter}")
+        lam = getattr(obj, "Lambda", None)
+        classes.append(
+            ClassSpec(
+                index=index,
+                name=name,
+                symmetry=symmetry,
+                diameter_m=diameter,
+                Lambda=None if lam is None else np.asarray(lam, dtype=np.float64),
+            )
+        )
+    return named, classes
+
+
 class PoseEstimator:
     """Estimate the poses of every instance in a cloud.
 
@@ -157,7 +199,6 @@ class PoseEstimator:
     ) -> None:
         self.runner = runner
         self.rotation_stage = rotation_stage
-        self.segment_stage = segment_stage
         self.calibration = calibration
         self.model_info = model_info
         if isinstance(default_roi, str):
@@ -166,40 +207,9 @@ class PoseEstimator:
             default_roi = model_info.input_roi
         self.default_roi: np.ndarray | None = None if default_roi is None else validate_roi(default_roi)
         self.config = config if config is not None else PostprocessConfig()
-        by_name = dict(objects) if isinstance(objects, Mapping) else {obj.name: obj for obj in objects}
-        missing = [name for name in model_info.class_names if name not in by_name]
-        if missing:
-            raise ValueError(
-                f"no catalog object for the model classes {missing}; objects given: {sorted(by_name)}"
-            )
-        self.objects = {name: by_name[name] for name in model_info.class_names}
-        self.classes: list[ClassSpec] = []
-        for index, name in enumerate(model_info.class_names, start=1):
-            obj = self.objects[name]
-            symmetry = model_info.symmetry(index)
-            if getattr(obj, "symmetry", symmetry) != symmetry:
-                # The model's symmetry decides how its rotations are read; the catalog should agree.
-                log.warning(
-                    "class %r: catalog symmetry %r differs from the model's %r; using the model's",
-                    name,
-                    obj.symmetry,
-                    symmetry,
-                )
-            diameter = float(obj.diameter_m)
-            if not (np.isfinite(diameter) and diameter > 0):
-                raise ValueError(f"object {name!r} has an invalid diameter_m {diameter}")
-            lam = getattr(obj, "Lambda", None)
-            self.classes.append(
-                ClassSpec(
-                    index=index,
-                    name=name,
-                    symmetry=symmetry,
-                    diameter_m=diameter,
-                    Lambda=None if lam is None else np.asarray(lam, dtype=np.float64),
-                )
-            )
+        self.objects, self.classes = class_specs(model_info, objects)
         self.surfaces = SurfaceCache(self.config.icp.model_points, seed=0)
-        self._radii: dict[str, float] = {}
+        self.segmenter = Segmenter(self.classes, self.objects, self.config, self.surfaces, segment_stage)
         self.workers = WorkerPool(workers)
         if calibration is not None:
             calibration.check_classes(model_info.class_names)
@@ -207,49 +217,14 @@ class PoseEstimator:
             self.classes, self.objects, self.config, self.surfaces, self.workers, rotation_stage, calibration
         )
 
-    def _segments(
-        self,
-        cloud: SceneCloud,
-        votes: Mapping[str, np.ndarray],
-        voters: np.ndarray,
-        instances: Sequence[Instance],
-    ) -> list[np.ndarray]:
-        """Each instance's segment of the scene (the rotation stage's input; ``config.grow_segments``)."""
-        samples = voters[np.asarray(votes["sample_index"], dtype=np.int64)]
-        members = [inst.members if inst.members is not None else np.zeros(0, np.int64) for inst in instances]
-        # The segment stage only feeds the rotation stage.
-        learned_by = self.segment_stage if self.rotation_stage is not None else None
-        if learned_by is None and not self.config.grow_segments:
-            return instance_segments(cloud.points, samples, members)
-        # The parts' radii need their meshes: only read when a segment reaches by them.
-        centres = np.stack([inst.t for inst in instances])
-        diameters = [self.classes[inst.class_index - 1].diameter_m for inst in instances]
-        radii = [self.radius_m(inst.class_name) for inst in instances]
-        if self.config.grow_segments:
-            margin = self.config.segment_margin_factor
-            members = grow_members(
-                samples,
-                np.argmax(votes["class_logits"], axis=1),
-                members,
-                [inst.class_index for inst in instances],
-                centres,
-                [r + margin * d for r, d in zip(radii, diameters, strict=True)],
-            )
-        segments = instance_segments(cloud.points, samples, members)
-        if learned_by is None:
-            return segments
-        learned = learned_by.segments(
-            cloud.points, centres, [inst.class_index for inst in instances], diameters, radii, cloud.tree
-        )
-        return [own if own is not None else seg for own, seg in zip(learned, segments, strict=True)]
+    @property
+    def segment_stage(self) -> SegmentStage | None:
+        """The model's segment stage (:attr:`segmenter`'s), or None."""
+        return self.segmenter.segment_stage
 
     def radius_m(self, name: str) -> float:
-        """How far a point of a ``name`` part lies from its origin (its centre); read once per class."""
-        radius = self._radii.get(name)
-        if radius is None:
-            radius = float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
-            self._radii[name] = radius
-        return radius
+        """How far a point of a ``name`` part lies from its origin (:meth:`Segmenter.radius_m`)."""
+        return self.segmenter.radius_m(name)
 
     @property
     def default_roi_values(self) -> list[float] | None:
@@ -357,9 +332,17 @@ class PoseEstimator:
                 min_score=0.0 if searched else o.min_score,
             )
             scene = SceneCloud(p.full)
+            # The segment stage only feeds the rotation stage: inside the search it runs a wave of parts
+            # at a time (a pick request pays for the parts it searches only); without one, every
+            # instance's learned segment is part of the answer.
+            segment_in_search = (
+                searched and self.rotation_stage is not None and self.segment_stage is not None
+            )
             if instances:
-                segments = self._segments(scene, votes, voters, instances)
+                segments = self.segmenter.clusters(scene, votes, voters, instances)
                 instances = [inst.replace(segment=seg) for inst, seg in zip(instances, segments, strict=True)]
+                if self.rotation_stage is not None and not segment_in_search:
+                    instances = self.segmenter.learned(scene, instances)
             t_post = _ms(start)
             start = time.perf_counter()
             alternatives = (
@@ -373,7 +356,14 @@ class PoseEstimator:
             if searched and instances:
                 stop_at = (o.max_instances, o.min_score) if o.stop_early and o.max_instances else None
                 instances, priors = self.search.run(
-                    instances, scene, alternatives, stop_at, o.priors, stage_ms, deadline
+                    instances,
+                    scene,
+                    alternatives,
+                    stop_at,
+                    o.priors,
+                    stage_ms,
+                    deadline,
+                    functools.partial(self.segmenter.learned, scene) if segment_in_search else None,
                 )
             elif o.icp and instances:
                 instances = self._refine_network_poses(instances, scene)

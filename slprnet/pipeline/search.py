@@ -194,6 +194,7 @@ class PoseSearch:
         priors: Sequence[PosePrior] | None = None,
         stage_ms: list[float] | None = None,
         deadline: Deadline | None = None,
+        segment: Callable[[list[Instance]], list[Instance]] | None = None,
     ) -> tuple[list[Instance], list[PosePrior]]:
         """Multi-start search per instance (:mod:`~slprnet.pipeline.hypotheses`), instances side by side
         on the worker threads; the score becomes the share of the refined pose's visible side that the
@@ -214,7 +215,8 @@ class PoseSearch:
         prior's searched score.
 
         With a rotation stage, each wave's instances get its hypotheses first (one network call per wave,
-        :meth:`hypotheses`; its milliseconds are appended to ``stage_ms``) and are searched from those
+        :meth:`hypotheses`; its milliseconds are appended to ``stage_ms``; ``segment`` first gives the
+        wave's instances their segments, e.g. the segment stage's masks) and are searched from those
         rotations; only when its best pose scores below :meth:`fallback_bar` is it searched again from
         the uniform starts (``icp.search_starts``), keeping the better fit.
 
@@ -355,9 +357,13 @@ class PoseSearch:
             check("the next wave of the pose search")
             if self.rotation_stage is not None:
                 t_stage = time.perf_counter()
-                starts = self.hypotheses([job[0] for job in wave], [job[1] for job in wave])
+                parts = [job[0] for job in wave]
+                if segment is not None:
+                    parts = segment(parts)
+                starts = self.hypotheses(parts, [job[1] for job in wave])
                 wave = [
-                    (inst, others, match, s) for (inst, others, match, _), s in zip(wave, starts, strict=True)
+                    (inst, others, match, s)
+                    for inst, (_, others, match, _), s in zip(parts, wave, starts, strict=True)
                 ]
                 if stage_ms is not None:
                     stage_ms.append(_ms(t_stage))

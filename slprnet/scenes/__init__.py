@@ -16,7 +16,9 @@ Modules (import them directly; this package imports nothing heavy):
 - :mod:`~slprnet.scenes.noise` — range-dependent depth noise and dropouts
 - :mod:`~slprnet.scenes.labels` — resampling and per-point class / instance / visibility
 - :mod:`~slprnet.scenes.generator` — scenes, presets, datasets over worker processes
-- :mod:`~slprnet.scenes.shard` — shard format v1: writer, ``load_dataset``, ``Scene``, ``split_seed``
+- :mod:`~slprnet.scenes.shard` — shard format v1: ``load_dataset``, ``Scene``, ``split_seed``
+- :mod:`~slprnet.scenes.shard_writer` — the shard writer (``SceneWriter``, atomic files)
 - :mod:`~slprnet.scenes.stats` — dataset statistics (``slprnet data inspect``)
-- :mod:`~slprnet.scenes.sileane` — Siléane layout export and import
+- :mod:`~slprnet.scenes.sileane` — Siléane layout and export
+- :mod:`~slprnet.scenes.sileane_import` — Siléane folders read back as scenes
 """

@@ -48,7 +48,8 @@ from slprnet.scenes.noise import NoiseConfig, apply_depth_noise
 from slprnet.scenes.physics import PhysicsConfig, PhysicsWorld, check_objects_fit
 from slprnet.scenes.render import DepthRenderer
 from slprnet.scenes.scene_object import SceneObject, load_scene_objects
-from slprnet.scenes.shard import MAX_SCENES, SceneWriter, scene_seed, split_seed, write_scene_file
+from slprnet.scenes.shard import MAX_SCENES, scene_seed, split_seed
+from slprnet.scenes.shard_writer import SceneWriter, write_scene_file
 
 __all__ = [
     "MODES",

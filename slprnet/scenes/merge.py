@@ -14,7 +14,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from slprnet.scenes.shard import ShardError, load_dataset, scene_file_name, write_json_atomic
+from slprnet.scenes.shard import ShardError, load_dataset, scene_file_name
+from slprnet.scenes.shard_writer import write_json_atomic
 
 
 def _object_key(manifest: dict[str, Any]) -> list[tuple[str, int, str]]:

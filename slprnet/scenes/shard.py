@@ -1,4 +1,6 @@
-"""Shard format v1 of synthetic scene datasets: writer, loader and the ``Scene`` record.
+"""Shard format v1 of synthetic scene datasets: the format, its loader and the ``Scene`` record.
+
+The writer is :mod:`slprnet.scenes.shard_writer`; this module defines what it writes and reads it back.
 
 Conventions: metres; camera frame OpenCV optical; poses ``T_camera_object`` (``p_camera = R @ p_object +
 t``); class ``0`` = background, ``1..C`` = the dataset's objects in manifest order; instance ``-1`` =
@@ -61,12 +63,10 @@ final name; the zip entries carry a fixed timestamp, so the same seed gives byte
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -84,15 +84,13 @@ __all__ = [
     "VERSION",
     "Dataset",
     "Scene",
-    "SceneWriter",
     "ShardError",
     "load_dataset",
     "read_npz",
     "scene_file_name",
     "scene_seed",
     "split_seed",
-    "write_json_atomic",
-    "write_npz_atomic",
+    "validate_scene_arrays",
 ]
 
 FORMAT = "slprnet-scenes"
@@ -151,168 +149,6 @@ def scene_seed(seed: int, index: int) -> int:
 
 def scene_file_name(index: int) -> str:
     return f"scenes/scene_{index:06d}.npz"
-
-
-# -- writing ---------------------------------------------------------------------------------------------
-
-
-def _atomic_target(path: Path) -> tuple[int, str]:
-    return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-
-
-def write_npz_atomic(path: str | os.PathLike[str], arrays: Mapping[str, Any]) -> tuple[int, str]:
-    """Write arrays as a compressed ``.npz`` (readable by ``numpy.load``), atomically and reproducibly.
-
-    ``numpy.savez_compressed`` stamps every zip entry with the current time; this writer uses a fixed
-    timestamp and sorted keys so that equal arrays give equal bytes.
-
-    Returns:
-        ``(size in bytes, sha256 hex digest)`` of the written file.
-    """
-    target = Path(path)
-    fd, tmp = _atomic_target(target)
-    try:
-        with os.fdopen(fd, "wb") as raw:
-            with zipfile.ZipFile(raw, mode="w", compression=zipfile.ZIP_DEFLATED, compresslevel=6) as zf:
-                for key in sorted(arrays):
-                    value = np.asarray(arrays[key])
-                    if value.dtype.hasobject:
-                        raise ValueError(f"array {key!r} has dtype object, which a shard cannot hold")
-                    info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                    info.compress_type = zipfile.ZIP_DEFLATED
-                    info.external_attr = 0o644 << 16
-                    with zf.open(info, "w", force_zip64=True) as f:
-                        # (np.ascontiguousarray would turn 0-d arrays into 1-d ones.)
-                        contiguous = value if value.flags.c_contiguous else value.copy(order="C")
-                        np.lib.format.write_array(f, contiguous, allow_pickle=False)
-            raw.flush()
-            os.fsync(raw.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    data = target.read_bytes()
-    return len(data), hashlib.sha256(data).hexdigest()
-
-
-def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
-    """Write JSON (sorted keys, indented) to a temporary file and rename it over ``path``."""
-    target = Path(path)
-    fd, tmp = _atomic_target(target)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, target)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-
-
-class SceneWriter:
-    """Creates a dataset directory, writes its scenes and, last, its manifest.
-
-    The directory must be new or empty unless ``overwrite`` is set; with ``overwrite`` the old manifest is
-    removed first, so the old dataset stops being loadable before any of its files is replaced.
-    """
-
-    def __init__(self, root: str | os.PathLike[str], overwrite: bool = False) -> None:
-        self.root = Path(root)
-        self.overwrite = overwrite
-        self.entries: dict[int, dict[str, Any]] = {}
-
-    def prepare(self) -> None:
-        """Create ``DIR/scenes`` and ``DIR/objects``.
-
-        Raises:
-            FileExistsError: the directory holds files and ``overwrite`` is not set.
-            OSError: it cannot be created or written.
-        """
-        root = self.root
-        if root.exists() and not root.is_dir():
-            raise FileExistsError(f"{root} exists and is not a directory")
-        if root.is_dir() and any(root.iterdir()):
-            if not self.overwrite:
-                raise FileExistsError(f"{root} is not empty (pass --overwrite to replace a dataset there)")
-            manifest = root / "manifest.json"
-            if manifest.exists():
-                manifest.unlink()
-            for sub in ("scenes", "objects"):
-                d = root / sub
-                if d.is_dir():
-                    for f in d.iterdir():
-                        if f.is_file() and (f.suffix == ".npz" or f.name.endswith(".tmp")):
-                            f.unlink()
-        (root / "scenes").mkdir(parents=True, exist_ok=True)
-        (root / "objects").mkdir(parents=True, exist_ok=True)
-        probe = root / ".write_probe"
-        probe.write_bytes(b"")
-        probe.unlink()
-
-    def write_object(self, name: str, vertices: npt.ArrayLike, faces: npt.ArrayLike) -> tuple[str, str]:
-        """Store an object's mesh; returns ``(relative file, sha256)``."""
-        rel = f"objects/{name}.npz"
-        _, digest = write_npz_atomic(
-            self.root / rel,
-            {"vertices": np.asarray(vertices, dtype=np.float64), "faces": np.asarray(faces, dtype=np.int32)},
-        )
-        return rel, digest
-
-    def write_scene(self, index: int, arrays: Mapping[str, npt.ArrayLike]) -> dict[str, Any]:
-        """Validate and write one scene; returns its manifest entry."""
-        entry = write_scene_file(self.root, index, arrays)
-        self.entries[index] = entry
-        return entry
-
-    def add_entry(self, entry: dict[str, Any]) -> None:
-        """Record a scene written elsewhere (by a worker process) with :func:`write_scene_file`."""
-        self.entries[int(entry["index"])] = entry
-
-    def finish(self, manifest: dict[str, Any]) -> dict[str, Any]:
-        """Write ``manifest.json`` (format, version and scene list are filled in here)."""
-        indices = sorted(self.entries)
-        if indices != list(range(len(indices))):
-            raise ShardError(f"scenes must be numbered 0..N-1, got {indices[:5]}...")
-        full = dict(manifest)
-        full.update(
-            format=FORMAT,
-            version=VERSION,
-            num_scenes=len(indices),
-            scenes=[self.entries[i] for i in indices],
-        )
-        write_json_atomic(self.root / "manifest.json", full)
-        return full
-
-    def abort(self) -> None:
-        """Remove the scene files of this run, so no stray partial shard lingers (no manifest is written)."""
-        scenes = self.root / "scenes"
-        if scenes.is_dir():
-            for f in scenes.iterdir():
-                if f.is_file() and (f.name.startswith("scene_") or f.name.endswith(".tmp")):
-                    with contextlib.suppress(OSError):
-                        f.unlink()
-
-
-def write_scene_file(
-    root: str | os.PathLike[str], index: int, arrays: Mapping[str, npt.ArrayLike]
-) -> dict[str, Any]:
-    """Validate a scene's arrays against the format and write ``scenes/scene_XXXXXX.npz`` under ``root``."""
-    checked = validate_scene_arrays(arrays)
-    rel = scene_file_name(index)
-    size, digest = write_npz_atomic(Path(root) / rel, checked)
-    return {
-        "index": int(index),
-        "file": rel,
-        "bytes": size,
-        "sha256": digest,
-        "num_instances": len(checked["inst_class"]),
-    }
 
 
 def validate_scene_arrays(arrays: Mapping[str, Any], where: str = "scene") -> dict[str, np.ndarray]:
@@ -482,7 +318,7 @@ _MANIFEST_KEYS = ("objects", "class_names", "camera", "depth_scale", "n_points",
 
 
 def load_dataset(root: str | os.PathLike[str], verify: bool = False) -> Dataset:
-    """Open a dataset directory written by :class:`SceneWriter`.
+    """Open a dataset directory written by :class:`~slprnet.scenes.shard_writer.SceneWriter`.
 
     Checks the manifest (format, version, required keys) and that every listed scene file exists with
     the recorded size; ``verify=True`` also checks every file's sha256.

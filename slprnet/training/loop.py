@@ -16,6 +16,8 @@ several times the pose network's (measured at the start of the default recipe), 
 would let them scale down the pose network's steps.
 Step ``s`` is batch ``s mod E`` of epoch ``s div E`` (``E`` batches per epoch) and every sample's
 randomness depends only on (seed, epoch, batch), so ``resume`` continues exactly where the run stopped.
+:mod:`slprnet.training.run_start` checks and loads what a run starts from (``resume``, ``init_from``,
+``init_sampler_from``).
 """
 
 from __future__ import annotations
@@ -31,18 +33,21 @@ from typing import Any
 
 import torch
 
-from slprnet.network.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from slprnet.network.heads import remap_class_channels
+from slprnet.network.checkpoint import Checkpoint, save_checkpoint
 from slprnet.network.losses import slpr_losses
 from slprnet.network.model import SLPRNet
 from slprnet.network.symmetry import SymmetryTable
 from slprnet.training.config import OptimConfig, TrainConfig
 from slprnet.training.data import ClassInfo, SampleBatcher, SceneSource
 from slprnet.training.metrics import PointMetrics
-
-
-class TrainError(ValueError):
-    """A run that cannot start or continue as asked (config or classes differ from the checkpoint's...)."""
+from slprnet.training.run_start import (
+    TrainError,
+    init_network,
+    load_initial,
+    load_resumable,
+    restore_resumed,
+    sampler_donor,
+)
 
 
 @dataclass
@@ -146,44 +151,6 @@ def _write_run_config(
     tmp.replace(run_dir / "config.json")
 
 
-# What --init may change: the sampler in front of the pose network. The sampling ablation (paper
-# Table 5) fine-tunes one trained pose network behind samplers of other kinds and sizes.
-_SAMPLER_FIELDS = frozenset({"sampler", "num_samples"})
-
-
-def _load_matching(model: torch.nn.Module, state: dict[str, torch.Tensor]) -> list[str]:
-    """Load every tensor of ``state`` whose name and shape ``model`` shares; return the names kept fresh.
-
-    A learned sampler's output layer decodes ``3 K`` numbers, so a checkpoint at another ``K`` keeps
-    its encoder and hidden layers and restarts only that layer (and a sampler of another kind starts
-    afresh).
-    """
-    own = model.state_dict()
-    usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
-    model.load_state_dict(usable, strict=False)
-    return sorted(k for k in own if k not in usable)
-
-
-def _sampler_donor(path: str | Path, initial: Checkpoint | None, config: TrainConfig) -> Checkpoint:
-    """The checkpoint ``init_sampler_from`` names, checked to hold a learned sampler this run can load."""
-    if initial is None:
-        raise TrainError("init_sampler_from needs init_from (the pose network's weights come from there)")
-    if config.model.sampler != "learned":
-        raise TrainError(
-            f"init_sampler_from: this run's sampler is {config.model.sampler!r}; "
-            "only a learned sampler has weights"
-        )
-    donor = load_checkpoint(path)
-    if donor.model_config.sampler != "learned":
-        raise TrainError(f"{path}: its sampler is {donor.model_config.sampler!r}, not a learned one")
-    fields = ("num_points", "sampler_encoder", "sampler_decoder")
-    mine, theirs = config.model.to_dict(), donor.model_config.to_dict()
-    differ = [f for f in fields if mine[f] != theirs[f]]
-    if differ:
-        raise TrainError(f"{path}: its sampler differs from this run's in {differ}")
-    return donor
-
-
 def train(
     config: TrainConfig,
     train_source: SceneSource,
@@ -249,35 +216,16 @@ def train(
         raise TrainError(str(exc)) from None
     resumed: Checkpoint | None = None
     if resume:
-        resumed = load_checkpoint(last_path)
-        if resumed.config_hash != config.hash():
-            saved = TrainConfig.from_dict(resumed.config)
-            if saved.with_overrides(steps=config.train.steps).hash() != config.hash():
-                raise TrainError(
-                    f"{last_path}: the run was trained with config {resumed.config_hash}, "
-                    f"not {config.hash()}; resume with the run's own config (only train.steps may change)"
-                )
-        if list(resumed.class_names) != list(classes.names):
-            raise TrainError(
-                f"{last_path}: classes {resumed.class_names} differ from the data's {list(classes.names)}"
-            )
+        resumed = load_resumable(last_path, config, classes)
     elif last_path.exists():
         raise FileExistsError(f"{run} already holds a training run; pass resume (--resume) or another --out")
     initial: Checkpoint | None = None
     if init_from is not None and resumed is None:
-        initial = load_checkpoint(init_from)
-        mine = {k: v for k, v in config.model.to_dict().items() if k not in _SAMPLER_FIELDS}
-        theirs = {k: v for k, v in initial.model_config.to_dict().items() if k not in _SAMPLER_FIELDS}
-        if mine != theirs:
-            differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-            raise TrainError(
-                f"{init_from}: its model config differs from this run's in {differ} (init needs the same "
-                f"pose network; only {sorted(_SAMPLER_FIELDS)} may change)"
-            )
+        initial = load_initial(init_from, config)
     # Where the sampler's weights come from: init_from's own, or another checkpoint's learned sampler.
     sampler_origin = initial
     if init_sampler_from is not None and resumed is None:
-        sampler_origin = _sampler_donor(init_sampler_from, initial, config)
+        sampler_origin = sampler_donor(init_sampler_from, initial, config)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     init_record = None if initial is None else str(init_from)
     sampler_record = None if sampler_origin is initial else str(init_sampler_from)
@@ -307,55 +255,11 @@ def train(
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, config.optim, total))
     step, best = 0, math.inf
     if resumed is not None:
-        model.load_state_dict(resumed.model_state)
-        if resumed.optimizer_state is not None:
-            opt.load_state_dict(resumed.optimizer_state)
-        if resumed.scheduler_state is not None:
-            sched.load_state_dict(resumed.scheduler_state)
-        step, best = resumed.step, resumed.best_metric
-        if "torch" in resumed.rng:
-            torch.set_rng_state(resumed.rng["torch"].cpu())
-        if "python" in resumed.rng:
-            random.setstate(_python_state(resumed.rng["python"]))
+        step, best = restore_resumed(resumed, model, opt, sched)
         say(f"resumed from {last_path} at step {step}")
     elif initial is not None:
         assert sampler_origin is not None
-        state = {k: v for k, v in initial.model_state.items() if not k.startswith("sampler.")}
-        state.update({k: v for k, v in sampler_origin.model_state.items() if k.startswith("sampler.")})
-        fresh: list[str] = []
-        if list(initial.class_names) != list(classes.names):
-            # Other parts: the class-dependent channels follow the names, new classes start as "an object".
-            state, fresh = remap_class_channels(state, list(initial.class_names), list(classes.names))
-        restarted = _load_matching(model, state)
-        resized = (
-            model.sampler is not None
-            and "sampler.out.weight" in restarted
-            and sampler_origin.model_config.sampler == "learned"
-            and state["sampler.out.weight"].shape[1] == model.sampler.out.in_features
-        )
-        if resized:
-            assert model.sampler is not None
-            model.sampler.resize_from(
-                state["sampler.out.weight"],
-                state["sampler.out.bias"],
-                torch.Generator().manual_seed(loop.seed),
-            )
-        say(
-            f"initialised the network from {init_from} (trained {initial.step} steps there)"
-            + (
-                f"; its sampler from {init_sampler_from} (trained {sampler_origin.step} steps there)"
-                if sampler_origin is not initial
-                else ""
-            )
-            + (f"; restarted {len(restarted)} tensors of another shape or sampler" if restarted else "")
-            + (f"; its sampler's output layer resized to K = {config.model.num_samples}" if resized else "")
-            + (
-                f"; classes {list(initial.class_names)} -> {list(classes.names)}"
-                + (f" ({', '.join(fresh)} new)" if fresh else "")
-                if list(initial.class_names) != list(classes.names)
-                else ""
-            )
-        )
+        say(init_network(model, initial, sampler_origin, classes, config, init_from, init_sampler_from))
 
     batcher = SampleBatcher(
         train_source,
@@ -509,9 +413,3 @@ def train(
         final_val=final_val,
         history=history,
     )
-
-
-def _python_state(state: Any) -> tuple:
-    # torch.save turns the tuple of random.getstate() into nested tuples/lists; random needs tuples.
-    version, internal, gauss = state
-    return (version, tuple(internal), gauss)

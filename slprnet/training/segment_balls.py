@@ -13,7 +13,8 @@ draw the stage's ``P`` points as :func:`~slprnet.pipeline.segment_stage.ball_inp
 
 File format (``.npz``, written to a temporary name then renamed): ``points (M, S, 3) float32``, ``mask
 (M, S) bool``, ``centre (M, 3)``, ``class_index (M,)`` in ``class_names`` order (1..C), ``diameter (M,)``,
-``detected (M,)`` bool, ``scene (M,)``, and ``class_names`` (a JSON string).
+``detected (M,)`` bool, ``scene (M,)``, ``class_names`` (a JSON string) and ``margin_factor`` (the reach's
+margin the balls were cut with, x diameter: the stage must be trained and exported with the same).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ class BallSet:
 
     arrays: dict[str, np.ndarray]
     class_names: list[str]
+    margin_factor: float
 
     def __len__(self) -> int:
         return len(self.arrays["class_index"])
@@ -54,27 +56,37 @@ class BallSet:
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.with_name(target.name + ".partial.npz")
-        payload: dict[str, Any] = {"class_names": json.dumps(self.class_names), **self.arrays}
+        payload: dict[str, Any] = {
+            "class_names": json.dumps(self.class_names),
+            "margin_factor": np.float64(self.margin_factor),
+            **self.arrays,
+        }
         np.savez(tmp, **payload)
         os.replace(tmp, target)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> BallSet:
         with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in _FIELDS if k not in data]
+            missing = [k for k in (*_FIELDS, "class_names", "margin_factor") if k not in data]
             if missing:
                 raise ValueError(f"{path} is not a ball file: it lacks {missing}")
-            return cls({k: data[k] for k in _FIELDS}, json.loads(str(data["class_names"])))
+            return cls(
+                {k: data[k] for k in _FIELDS},
+                json.loads(str(data["class_names"])),
+                float(data["margin_factor"]),
+            )
 
     @classmethod
     def concatenate(cls, parts: Sequence[BallSet]) -> BallSet:
         if not parts:
             raise ValueError("no ball sets to concatenate")
-        names = parts[0].class_names
+        names, margin = parts[0].class_names, parts[0].margin_factor
         for p in parts[1:]:
             if p.class_names != names:
                 raise ValueError(f"ball sets of different classes: {names} and {p.class_names}")
-        return cls({k: np.concatenate([p.arrays[k] for p in parts]) for k in _FIELDS}, names)
+            if p.margin_factor != margin:
+                raise ValueError(f"ball sets cut with different margins: {margin} and {p.margin_factor}")
+        return cls({k: np.concatenate([p.arrays[k] for p in parts]) for k in _FIELDS}, names, margin)
 
 
 def build_balls(
@@ -182,4 +194,4 @@ def build_balls(
         "detected": np.asarray(rows["detected"], dtype=bool),
         "scene": np.asarray(rows["scene"], dtype=np.int32),
     }
-    return BallSet(out, list(class_names))
+    return BallSet(out, list(class_names), float(margin_factor))

@@ -147,6 +147,13 @@ def train_segment_stage(
     ckpt_path = Path(out) / "checkpoints" / "last.pt"
     if resume and ckpt_path.is_file():
         config = SegmentTrainConfig.from_dict(load_segment_checkpoint(ckpt_path)["config"])
+    # The stage is exported with the config's margin: balls cut with another teach another reach.
+    for name, balls in (("training", train), ("validation", val)):
+        if balls is not None and balls.margin_factor != config.margin_factor:
+            raise ValueError(
+                f"the {name} balls were cut with margin {balls.margin_factor}, the config says "
+                f"{config.margin_factor}"
+            )
     net = build_network(config, len(train.class_names))
 
     def loss_of_batch(rng: np.random.Generator) -> torch.Tensor:

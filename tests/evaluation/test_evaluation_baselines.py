@@ -8,13 +8,9 @@ import numpy as np
 import pytest
 
 from slprnet.evaluation.baselines import make_detector
-from slprnet.evaluation.baselines.common import (
-    BinRemovalConfig,
-    Deadline,
-    remove_bin,
-    scene_points,
-    suppress_overlaps,
-)
+from slprnet.evaluation.baselines.bin_removal import BinRemovalConfig, remove_bin
+from slprnet.evaluation.baselines.clouds import scene_points
+from slprnet.evaluation.baselines.common import Deadline, suppress_overlaps
 from slprnet.evaluation.baselines.fpfh import FpfhConfig, FpfhDetector
 from slprnet.evaluation.baselines.ppf import PpfConfig, PpfDetector
 from slprnet.evaluation.runner import Detection

@@ -18,7 +18,7 @@ from slprnet.scenes.container import BinSpec
 from slprnet.scenes.generator import GeneratorConfig, generate_dataset
 from slprnet.scenes.scene_object import load_scene_objects
 from slprnet.scenes.shard import Dataset, Scene, load_dataset
-from slprnet.scenes.sileane import import_sileane
+from slprnet.scenes.sileane_import import import_sileane
 
 NAMES = ["bunny", "gear"]
 

@@ -1,4 +1,4 @@
-"""model_export.parity and the verified write of model_export.export, at the Python API."""
+"""model_export.parity and model_export.verified_write, at the Python API."""
 
 from __future__ import annotations
 
@@ -10,9 +10,10 @@ import onnx
 import pytest
 from export_helpers import Exported
 
-from model_export.export import ExportError, ParityError, write_verified
+from model_export.errors import ExportError, ParityError
 from model_export.metadata import get_metadata, set_metadata
 from model_export.parity import ParityTolerance, check_parity, synthetic_clouds
+from model_export.verified_write import write_verified
 from slprnet.network.checkpoint import load_checkpoint
 
 

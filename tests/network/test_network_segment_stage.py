@@ -63,6 +63,19 @@ def test_balls_label_the_points_of_their_part(balls: Path, bins: Path) -> None:
         assert np.linalg.norm(a["points"][i] - a["centre"][i], axis=1).max() < a["diameter"][i]
 
 
+def test_training_refuses_balls_cut_with_another_margin(
+    balls: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The stage is exported with its config's margin: balls cut with another would teach another reach."""
+    assert BallSet.load(balls).margin_factor == 0.1
+    config = tmp_path / "wide.json"
+    config.write_text(json.dumps(TINY | {"margin_factor": 0.3}))
+    args = ["segment", "train", "--train", str(balls), "--out", str(tmp_path / "run"), "--quiet"]
+    assert main([*args, "--config", str(config)]) == 2
+    assert "cut with margin 0.1, the config says 0.3" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "checkpoints" / "last.pt").exists()
+
+
 def test_train_resume_export_and_serve(balls: Path, bins: Path, tmp_path: Path) -> None:
     config = tmp_path / "tiny.json"
     config.write_text(json.dumps(TINY))

@@ -232,7 +232,7 @@ def test_add_decimates_a_dense_mesh(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 
 def test_write_object_dir_never_leaves_a_half_written_object(tmp_path: Path) -> None:
-    from slprnet.objects.prepare import write_object_dir
+    from slprnet.objects.object_dir import write_object_dir
 
     mesh = trimesh.creation.box(extents=(0.05, 0.04, 0.03))
     good = {"format": "slprnet-object", "format_version": 1, "name": "thing", "mesh": "mesh.ply"}

@@ -109,6 +109,7 @@ def make(
     workers=0,
     rotation_stage=None,
     calibration=None,
+    segment_stage=None,
     **config,
 ):
     frame, truth, info, objects = scene
@@ -129,6 +130,7 @@ def make(
         workers=workers,
         rotation_stage=rotation_stage,
         calibration=calibration,
+        segment_stage=segment_stage,
     )
     return estimator, runner
 
@@ -421,6 +423,55 @@ def test_stop_early_searches_the_network_order_until_enough_parts_are_found(
     assert len(ask(one, max_instances=2, icp=False)) == 2 and not searched
     with pytest.raises(ValueError, match="stop_early needs max_instances"):
         one.estimate(pts, EstimateOptions(stop_early=True))
+
+
+class _CountedNearCentreMask:
+    """A stand-in segment-stage network that marks the ball points within 0.3 diameters of the ball's
+    centre, recording how many balls each call gets."""
+
+    def __init__(self) -> None:
+        self.batches: list[int] = []
+
+    def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        self.batches.append(len(points))
+        return 0.3 - np.linalg.norm(points, axis=2)
+
+
+def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
+    """Inside the search the segment stage runs a wave at a time: a pick request (one part, stop early)
+    cuts one ball, a whole frame one per part; the rotation stage sees those masks (every segment lies
+    within the ball's marked reach); without the search every instance's mask comes back."""
+    from slprnet.pipeline.rotation_stage import RotationStage, RotationStageInfo, rotation_grid
+    from slprnet.pipeline.segment_stage import SegmentStage, SegmentStageInfo
+
+    grid = rotation_grid(256)
+    seen: list[np.ndarray] = []
+
+    class Recording(PeakedRotationNetwork):
+        def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
+            seen.extend(points)
+            return super().__call__(points, view, classes)
+
+    stage = RotationStage(
+        Recording(grid, {1: 7, 2: 99}), RotationStageInfo(("bunny", "duck"), 256, 64), ["bunny", "duck"]
+    )
+    masks = _CountedNearCentreMask()
+    segments = SegmentStage(masks, SegmentStageInfo(("bunny", "duck"), 128, 0.1), ["bunny", "duck"])
+    est, _ = make(scene, rotation_stage=stage, segment_stage=segments, workers=2)
+    pts = scene[0].points
+    picked = est.estimate(pts, EstimateOptions(max_instances=1, min_score=0.0, stop_early=True)).instances
+    assert len(picked) == 1 and masks.batches == [1]
+    masks.batches.clear()
+    seen.clear()
+    assert len(est.estimate(pts).instances) == 3 and sum(masks.batches) == 3
+    # Crops are in diameters: the masks (0.3 of one about the centre) reach less far than whole parts.
+    masked_reach = max(float(np.linalg.norm(crop, axis=1).max()) for crop in seen)
+    seen.clear()
+    make(scene, rotation_stage=stage, workers=2)[0].estimate(pts)
+    assert masked_reach < 0.4 < max(float(np.linalg.norm(crop, axis=1).max()) for crop in seen)
+    masks.batches.clear()
+    detected = est.estimate(pts, EstimateOptions(icp=False)).instances
+    assert masks.batches == [3] and all(inst.segment is not None for inst in detected)
 
 
 def test_priors_track_parts_that_stayed_and_search_the_rest(scene, searched: list[np.ndarray]) -> None:

@@ -11,14 +11,7 @@ from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
 from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.depth_test import DepthSupport, RayIndex, depth_support, depth_supports
-from slprnet.pipeline.hypotheses import (
-    fibonacci_directions,
-    offset_centres,
-    search_and_refine,
-    search_pose,
-    start_rotations,
-    track_pose,
-)
+from slprnet.pipeline.hypotheses import search_and_refine, search_pose, track_pose
 from slprnet.pipeline.refine import (
     ModelSurface,
     SceneCloud,
@@ -27,6 +20,7 @@ from slprnet.pipeline.refine import (
     facing_masks,
     refine_pose,
 )
+from slprnet.pipeline.search_starts import fibonacci_directions, offset_centres, start_rotations
 
 # The pose of the part in the single-part views below.
 R_TRUE = axis_angle_to_matrix(np.array([0.5, -0.7, 0.2]))

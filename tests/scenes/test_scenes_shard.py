@@ -16,13 +16,12 @@ from slprnet.scenes.scene_object import load_scene_objects
 from slprnet.scenes.shard import (
     FORMAT,
     VERSION,
-    SceneWriter,
     ShardError,
     load_dataset,
     read_npz,
     validate_scene_arrays,
-    write_npz_atomic,
 )
+from slprnet.scenes.shard_writer import SceneWriter, write_npz_atomic
 
 CONFIG = GeneratorConfig(
     min_objects=3, max_objects=5, n_points=512, bin=BinSpec(0.3, 0.3, 0.3), camera_height_m=0.8

@@ -16,7 +16,8 @@ from slprnet.scenes.generator import GeneratorConfig, generate_dataset
 from slprnet.scenes.noise import NoiseConfig
 from slprnet.scenes.scene_object import load_scene_objects
 from slprnet.scenes.shard import Dataset, load_dataset
-from slprnet.scenes.sileane import export_sileane, import_sileane, read_camera_params
+from slprnet.scenes.sileane import export_sileane, read_camera_params
+from slprnet.scenes.sileane_import import import_sileane
 
 NAMES = ["gear", "pin"]
 

@@ -13,7 +13,8 @@ from slprnet.cli.main import main
 from slprnet.network.checkpoint import load_checkpoint
 from slprnet.training.config import TrainConfig
 from slprnet.training.data import ClassInfo, ListSource
-from slprnet.training.loop import TrainError, lr_factor, train
+from slprnet.training.loop import lr_factor, train
+from slprnet.training.run_start import TrainError
 
 torch.set_num_threads(1)
 

@@ -5,8 +5,8 @@ catalog mesh frame (``p_camera = R @ p_object + t``). Every length below is a fa
 object searched for, so a 6 cm gear and a 14 cm mug get the same treatment.
 
 Per scene: back-project the depth image (:func:`slprnet.geometry.camera.depth_to_points`), remove the
-bin (:func:`slprnet.evaluation.baselines.common.remove_bin`: RANSAC planes, no knowledge of the bin); then
-per requested class:
+bin (:func:`slprnet.evaluation.baselines.bin_removal.remove_bin`: RANSAC planes, no knowledge of the bin);
+then per requested class:
 
 1. thin the remaining points to a ``voxel_factor`` grid (0.05 d: 5 mm for a 10 cm part), estimate normals
    (radius 0.1 d, oriented to the camera) and FPFH features (radius ``feature_radius_factor`` = 0.25 d,
@@ -53,15 +53,14 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from slprnet.evaluation.baselines.bin_removal import BinRemovalConfig
+from slprnet.evaluation.baselines.clouds import oriented_normals, point_cloud
 from slprnet.evaluation.baselines.common import (
     BaselineDetector,
-    BinRemovalConfig,
     Candidate,
     Deadline,
     add_or_replace,
     claim_points,
-    oriented_normals,
-    point_cloud,
 )
 from slprnet.objects.catalog import Catalog, ObjectSpec
 from slprnet.pipeline.config import IcpConfig

@@ -6,7 +6,7 @@ hash tables quantise distances, and in metres its poses on easy bins are much wo
 factors of the object diameter ``d``.
 
 Per scene: back-project the depth image, remove the bin (as for FPFH,
-:func:`slprnet.evaluation.baselines.common.remove_bin`), then per requested class:
+:func:`slprnet.evaluation.baselines.bin_removal.remove_bin`), then per requested class:
 
 1. the model: the catalog mesh sampled densely (20 000 points with outward normals), thinned to a
    ``sampling_factor`` grid (0.05 d) and trained with ``PPF3DDetector(relativeSamplingStep=0.05,
@@ -44,15 +44,14 @@ from typing import Any
 
 import numpy as np
 
+from slprnet.evaluation.baselines.bin_removal import BinRemovalConfig
+from slprnet.evaluation.baselines.clouds import oriented_normals, point_cloud
 from slprnet.evaluation.baselines.common import (
     BaselineDetector,
-    BinRemovalConfig,
     Candidate,
     Deadline,
     add_or_replace,
     duplicate_index,
-    oriented_normals,
-    point_cloud,
 )
 from slprnet.objects.catalog import Catalog, ObjectSpec
 from slprnet.pipeline.config import IcpConfig

@@ -1,0 +1,111 @@
+"""Each detected instance's segment of the scene: the points the rotation stage sees.
+
+Two sources, one per stage of the model: the first stage's cluster (every scene point takes the instance of
+its nearest sampled point, :func:`~slprnet.pipeline.rotation_stage.instance_segments`, optionally grown by
+the class's unclaimed samples in reach, :func:`~slprnet.pipeline.rotation_stage.grow_members`), and the
+segment stage's learned mask around the instance's centre (:mod:`~slprnet.pipeline.segment_stage`), which
+replaces the cluster's where it marks enough points. The pipeline asks for the clusters' segments of the
+whole frame and the learned ones a wave of searched parts at a time (:mod:`~slprnet.pipeline.search`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from slprnet.pipeline.config import PostprocessConfig
+from slprnet.pipeline.postprocess import ClassSpec
+from slprnet.pipeline.refine import SceneCloud, SurfaceCache
+from slprnet.pipeline.rotation_stage import grow_members, instance_segments
+from slprnet.pipeline.segment_stage import SegmentStage
+from slprnet.pipeline.types import Instance
+
+if TYPE_CHECKING:
+    from slprnet.objects.catalog import ObjectSpec
+
+
+class Segmenter:
+    """The segments of a model's instances.
+
+    Args:
+        classes: the model's classes (index order).
+        objects: their catalog objects by name (meshes read only when a segment reaches by a part's radius).
+        config: ``grow_segments`` and ``segment_margin_factor``.
+        surfaces: the model surfaces the parts' radii are read from.
+        segment_stage: the learned masks, or None (the clusters' segments only).
+    """
+
+    def __init__(
+        self,
+        classes: Sequence[ClassSpec],
+        objects: Mapping[str, ObjectSpec],
+        config: PostprocessConfig,
+        surfaces: SurfaceCache,
+        segment_stage: SegmentStage | None = None,
+    ) -> None:
+        self.classes = list(classes)
+        self.objects = objects
+        self.config = config
+        self.surfaces = surfaces
+        self.segment_stage = segment_stage
+        self._radii: dict[str, float] = {}
+
+    def radius_m(self, name: str) -> float:
+        """How far a point of a ``name`` part lies from its origin (its centre); read once per class."""
+        radius = self._radii.get(name)
+        if radius is None:
+            radius = float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
+            self._radii[name] = radius
+        return radius
+
+    def clusters(
+        self,
+        cloud: SceneCloud,
+        votes: Mapping[str, np.ndarray],
+        voters: np.ndarray,
+        instances: Sequence[Instance],
+    ) -> list[np.ndarray]:
+        """Each instance's ``(M_i, 3)`` segment from its cluster's votes (grown: ``config.grow_segments``).
+
+        Args:
+            cloud: the full-resolution scene.
+            votes: the first stage's merged outputs (``sample_index (S,)``, ``class_logits (S, C+1)``).
+            voters: ``(V, 3)`` the clouds the network saw, stacked (what ``sample_index`` indexes).
+            instances: the clustered instances (``members``: their rows of the votes).
+        """
+        samples = voters[np.asarray(votes["sample_index"], dtype=np.int64)]
+        members = [inst.members if inst.members is not None else np.zeros(0, np.int64) for inst in instances]
+        if self.config.grow_segments:
+            margin = self.config.segment_margin_factor
+            members = grow_members(
+                samples,
+                np.argmax(votes["class_logits"], axis=1),
+                members,
+                [inst.class_index for inst in instances],
+                np.stack([inst.t for inst in instances]),
+                [
+                    self.radius_m(inst.class_name) + margin * self.classes[inst.class_index - 1].diameter_m
+                    for inst in instances
+                ],
+            )
+        return instance_segments(cloud.points, samples, members)
+
+    def learned(self, cloud: SceneCloud, instances: Sequence[Instance]) -> list[Instance]:
+        """The instances with the segment stage's masks as their segments (an instance the stage marks
+        too few points of keeps its own; all keep theirs without a segment stage)."""
+        if self.segment_stage is None or not instances:
+            return list(instances)
+        masks = self.segment_stage.segments(
+            cloud.points,
+            np.stack([inst.t for inst in instances]),
+            [inst.class_index for inst in instances],
+            [self.classes[inst.class_index - 1].diameter_m for inst in instances],
+            [self.radius_m(inst.class_name) for inst in instances],
+            cloud.tree,
+        )
+        return [
+            inst if own is None else inst.replace(segment=own)
+            for inst, own in zip(instances, masks, strict=True)
+        ]
