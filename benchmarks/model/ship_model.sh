@@ -13,8 +13,9 @@
 # The steps (the default: "data balls segment crops rotation export eval"):
 #
 #   data            the hard-preset bins (train 300 mixed + 300 single, val 30 mixed, test 50 single + 30 mixed)
-#   balls           the segment stage's balls of the training and validation bins: around the first stage's
-#                   detections and the true centres (slprnet segment balls)
+#   balls           the segment stage's balls of the training and validation bins ($BALL_TRAIN, $BALL_VAL):
+#                   around the first stage's detections and the true centres (slprnet segment balls), cut
+#                   with the segment config's margin
 #   segment         the segment stage on those balls: configs/segment-stage.json (slprnet segment train),
 #                   exported beside a copy of the first stage and the current rotation stage ($SEGMENT_MODEL)
 #                   so that the crops are cut with it
@@ -73,6 +74,9 @@ CROPS=${CROPS:-runs/rotation}
 SEGMENT_RUN=${SEGMENT_RUN:-runs/segment/stage}
 SEGMENT_CONFIG=${SEGMENT_CONFIG:-configs/segment-stage.json}
 BALLS=${BALLS:-runs/segment}
+# The segment stage's bins (the shipped stage's: the clean ones; the cell bins can be added).
+BALL_TRAIN=${BALL_TRAIN:-"data/train_mixed data/train_single"}
+BALL_VAL=${BALL_VAL:-"data/val_mixed"}
 # The first stage with the rotation stage and the freshly trained segment stage beside it: what the crops
 # are cut with.
 SEGMENT_MODEL=${SEGMENT_MODEL:-runs/segment/model}
@@ -155,10 +159,16 @@ fi
 
 if has balls; then
   mkdir -p "$BALLS"
-  "$SLPRNET" segment balls --data data/train_mixed --data data/train_single --model "$FIRST_ONNX" \
+  # The balls are cut with the reach the stage is trained and exported with: the config's margin.
+  margin=$(.venv/bin/python -c 'import json, sys; print(json.load(open(sys.argv[1]))["margin_factor"])' "$SEGMENT_CONFIG")
+  ball_data=()
+  for d in $BALL_TRAIN; do ball_data+=(--data "$d"); done
+  "$SLPRNET" segment balls "${ball_data[@]}" --model "$FIRST_ONNX" --margin "$margin" \
     --out "$BALLS/balls_train.npz" --threads 2 --no-progress > "$BALLS/balls_train.json"
-  "$SLPRNET" segment balls --data data/val_mixed --model "$FIRST_ONNX" --out "$BALLS/balls_val.npz" \
-    --threads 2 --no-progress > "$BALLS/balls_val.json"
+  ball_data=()
+  for d in $BALL_VAL; do ball_data+=(--data "$d"); done
+  "$SLPRNET" segment balls "${ball_data[@]}" --model "$FIRST_ONNX" --margin "$margin" \
+    --out "$BALLS/balls_val.npz" --threads 2 --no-progress > "$BALLS/balls_val.json"
 fi
 
 if has segment; then

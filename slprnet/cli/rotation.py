@@ -159,7 +159,7 @@ def _train(args: argparse.Namespace) -> int:
         lambda data: RotationTrainConfig() if data is None else RotationTrainConfig.from_dict(data),
         load_rotation_checkpoint,
         lambda config, log: train_rotation_stage(
-            train, val, args.out, config, args.resume, args.minutes, log, device=args.device
+            train, val, args.out, config, args.resume, args.minutes, log, device=args.device, steps=args.steps
         ),
         lambda val: ", ".join(
             f"{n} {v['median_deg']:.1f} deg {100 * v['within_30']:.0f}%" for n, v in val.items()

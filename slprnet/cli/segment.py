@@ -112,7 +112,9 @@ def _train(args: argparse.Namespace) -> int:
         args,
         lambda data: SegmentTrainConfig() if data is None else SegmentTrainConfig.from_dict(data),
         load_segment_checkpoint,
-        lambda config, log: train_segment_stage(train, val, args.out, config, args.resume, args.minutes, log),
+        lambda config, log: train_segment_stage(
+            train, val, args.out, config, args.resume, args.minutes, log, steps=args.steps
+        ),
         lambda val: ", ".join(f"{n} IoU {v['median_iou']:.2f}" for n, v in val.items()),
     )
 

@@ -4,6 +4,7 @@ checkpoint when resuming, else ``--config`` or the defaults), progress lines, an
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -24,6 +25,13 @@ def add_training_arguments(parser: argparse.ArgumentParser, data: str, config: s
     parser.add_argument("--config", type=Path, default=None, help=f"JSON of {config} fields")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out")
     parser.add_argument("--minutes", type=float, default=None, help="stop this invocation after M minutes")
+    parser.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="with --resume: the run's new total of steps (its cosine schedule follows the new total from "
+        "the step it is at)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -35,7 +43,8 @@ def run_stage_training(
     train: Callable[[Any, Callable[[dict[str, Any]], None]], dict[str, Any]],
     describe_val: Callable[[dict[str, Any]], str],
 ) -> int:
-    """Train one stage from the parsed ``args`` (``out``, ``config``, ``resume``, ``threads``, ``quiet``).
+    """Train one stage from the parsed ``args`` (``out``, ``config``, ``resume``, ``steps``, ``threads``,
+    ``quiet``).
 
     Args:
         config_of: the stage's config from a JSON dict (None: the defaults).
@@ -46,9 +55,15 @@ def run_stage_training(
     import torch
 
     torch.set_num_threads(max(1, args.threads))
+    if args.steps is not None and (not args.resume or args.steps < 1):
+        raise CliError(
+            f"--steps sets a resumed run's total: needs --resume and a count >= 1, got {args.steps}"
+        )
     try:
         if args.resume:
             config = config_of(load_checkpoint(args.out / "checkpoints" / "last.pt")["config"])
+            if args.steps is not None:
+                config = dataclasses.replace(config, steps=args.steps)
         elif args.config:
             config = config_of(json.loads(args.config.read_text()))
         else:

@@ -18,7 +18,6 @@ It is safe to call from several threads at once when the runner is (onnxruntime 
 from __future__ import annotations
 
 import functools
-import logging
 import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
@@ -29,11 +28,10 @@ from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding, depth_to_po
 from slprnet.pipeline.calibration import ScoreCalibration
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
-from slprnet.pipeline.model_info import ModelInfo
+from slprnet.pipeline.model_info import ModelInfo, class_specs
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
-    ClassSpec,
     alternative_classes,
     check_outputs,
     postprocess,
@@ -81,8 +79,6 @@ __all__ = [
     "Track",
 ]
 
-log = logging.getLogger(__name__)
-
 Runner = Callable[[np.ndarray], Mapping[str, np.ndarray]]
 
 
@@ -115,46 +111,6 @@ def merge_passes(
         [np.asarray(o["sample_index"], dtype=np.int64) + i * n for i, o in enumerate(outputs)]
     )
     return merged, np.concatenate(inputs)
-
-
-def class_specs(
-    model_info: ModelInfo, objects: Mapping[str, ObjectSpec] | Sequence[ObjectSpec]
-) -> tuple[dict[str, ObjectSpec], list[ClassSpec]]:
-    """The catalog objects of the model's classes by name (index order) and their :class:`ClassSpec`
-    (see :class:`PoseEstimator`'s ``objects``); ValueError: an object is missing or its diameter invalid."""
-    by_name = dict(objects) if isinstance(objects, Mapping) else {obj.name: obj for obj in objects}
-    missing = [name for name in model_info.class_names if name not in by_name]
-    if missing:
-        raise ValueError(
-            f"no catalog object for the model classes {missing}; objects given: {sorted(by_name)}"
-        )
-    named = {name: by_name[name] for name in model_info.class_names}
-    classes: list[ClassSpec] = []
-    for index, name in enumerate(model_info.class_names, start=1):
-        obj = named[name]
-        symmetry = model_info.symmetry(index)
-        if getattr(obj, "symmetry", symmetry) != symmetry:
-            # The model's symmetry decides how its rotations are read; the catalog should agree.
-            log.warning(
-                "class %r: catalog symmetry %r differs from the model's %r; using the model's",
-                name,
-                obj.symmetry,
-                symmetry,
-            )
-        diameter = float(obj.diameter_m)
-        if not (np.isfinite(diameter) and diameter > 0):
-            raise ValueError(f"object {name!r} has an invalid diameter_m {diameter}")
-        lam = getattr(obj, "Lambda", None)
-        classes.append(
-            ClassSpec(
-                index=index,
-                name=name,
-                symmetry=symmetry,
-                diameter_m=diameter,
-                Lambda=None if lam is None else np.asarray(lam, dtype=np.float64),
-            )
-        )
-    return named, classes
 
 
 class PoseEstimator:
@@ -343,11 +299,10 @@ class PoseEstimator:
                 instances = [inst.replace(segment=seg) for inst, seg in zip(instances, segments, strict=True)]
                 if self.rotation_stage is not None and not segment_in_search:
                     instances = self.segmenter.learned(scene, instances)
-            t_post = _ms(start)
-            start = time.perf_counter()
             alternatives = (
                 alternative_classes(votes, instances, self.classes, self.config, keep) if searched else None
             )
+            t_post = _ms(start)
             start = time.perf_counter()
             priors: list[PosePrior] = []
             # The rotation stage runs inside the search (a wave of parts at a time, so a pick request pays

@@ -8,14 +8,21 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Mapping
+import logging
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
+from slprnet.pipeline.postprocess import ClassSpec
 from slprnet.pipeline.preprocess import roi_tuple
+
+if TYPE_CHECKING:
+    from slprnet.objects.catalog import ObjectSpec
+
+log = logging.getLogger(__name__)
 
 # Keys of the ONNX model's metadata_props (docs/ARCHITECTURE.md, "ONNX metadata").
 METADATA_KEYS = ("name", "version", "class_names", "symmetries", "n_points", "k", "units", "config_hash")
@@ -166,3 +173,47 @@ class ModelInfo:
             config_hash=meta.get("config_hash", ""),
             input_roi=input_roi(),
         )
+
+
+def class_specs(
+    model_info: ModelInfo, objects: Mapping[str, ObjectSpec] | Sequence[ObjectSpec]
+) -> tuple[dict[str, ObjectSpec], list[ClassSpec]]:
+    """The catalog objects of the model's classes by name (index order) and their :class:`ClassSpec` (see
+    :class:`~slprnet.pipeline.estimator.PoseEstimator`'s ``objects``).
+
+    Raises:
+        ValueError: an object of a model class is missing, or its diameter is not positive.
+    """
+    by_name = dict(objects) if isinstance(objects, Mapping) else {obj.name: obj for obj in objects}
+    missing = [name for name in model_info.class_names if name not in by_name]
+    if missing:
+        raise ValueError(
+            f"no catalog object for the model classes {missing}; objects given: {sorted(by_name)}"
+        )
+    named = {name: by_name[name] for name in model_info.class_names}
+    classes: list[ClassSpec] = []
+    for index, name in enumerate(model_info.class_names, start=1):
+        obj = named[name]
+        symmetry = model_info.symmetry(index)
+        if getattr(obj, "symmetry", symmetry) != symmetry:
+            # The model's symmetry decides how its rotations are read; the catalog should agree.
+            log.warning(
+                "class %r: catalog symmetry %r differs from the model's %r; using the model's",
+                name,
+                obj.symmetry,
+                symmetry,
+            )
+        diameter = float(obj.diameter_m)
+        if not (np.isfinite(diameter) and diameter > 0):
+            raise ValueError(f"object {name!r} has an invalid diameter_m {diameter}")
+        lam = getattr(obj, "Lambda", None)
+        classes.append(
+            ClassSpec(
+                index=index,
+                name=name,
+                symmetry=symmetry,
+                diameter_m=diameter,
+                Lambda=None if lam is None else np.asarray(lam, dtype=np.float64),
+            )
+        )
+    return named, classes

@@ -29,7 +29,7 @@ from slprnet.network.rotation_net import CropRotationNet
 from slprnet.network.symmetry import SymmetryTable, rotation_error
 from slprnet.pipeline.rotation_stage import rotation_grid
 from slprnet.training.rotation_crops import CropSet
-from slprnet.training.stage_loop import config_from_dict, load_stage_checkpoint, train_stage
+from slprnet.training.stage_loop import config_from_dict, load_stage_checkpoint, resumed_config, train_stage
 
 CHECKPOINT_KIND = "slprnet-rotation-stage"
 
@@ -202,15 +202,20 @@ def train_rotation_stage(
     stop_after_minutes: float | None = None,
     log: Callable[[dict[str, Any]], None] | None = None,
     device: str = "cpu",
+    steps: int | None = None,
 ) -> dict[str, Any]:
     """Train (or resume) a run (:func:`~slprnet.training.stage_loop.train_stage`); returns its summary.
+
+    A resumed run keeps its config; ``steps`` gives it a new total (:func:`resumed_config`).
 
     ``device`` is a torch device (``cpu``, ``cuda``); batches are made on the CPU and moved there, and
     checkpoints always load on the CPU.
     """
     ckpt_path = Path(out) / "checkpoints" / "last.pt"
     if resume and ckpt_path.is_file():
-        config = RotationTrainConfig.from_dict(load_rotation_checkpoint(ckpt_path)["config"])
+        config = resumed_config(
+            RotationTrainConfig.from_dict(load_rotation_checkpoint(ckpt_path)["config"]), steps
+        )
     table = symmetry_table(train.symmetries).to(device)
     net = build_network(config, len(train.class_names)).to(device)
     grid = torch.tensor(rotation_grid(config.grid_size), dtype=torch.float32, device=device)

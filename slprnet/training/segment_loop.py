@@ -21,7 +21,7 @@ import torch
 from slprnet.network.segment_net import BallSegmentNet
 from slprnet.training.rotation_loop import rotations_about_z
 from slprnet.training.segment_balls import BallSet
-from slprnet.training.stage_loop import config_from_dict, load_stage_checkpoint, train_stage
+from slprnet.training.stage_loop import config_from_dict, load_stage_checkpoint, resumed_config, train_stage
 
 CHECKPOINT_KIND = "slprnet-segment-stage"
 
@@ -142,11 +142,16 @@ def train_segment_stage(
     resume: bool = False,
     stop_after_minutes: float | None = None,
     log: Callable[[dict[str, Any]], None] | None = None,
+    steps: int | None = None,
 ) -> dict[str, Any]:
-    """Train (or resume) a run (:func:`~slprnet.training.stage_loop.train_stage`); returns its summary."""
+    """Train (or resume) a run (:func:`~slprnet.training.stage_loop.train_stage`); returns its summary.
+
+    A resumed run keeps its config; ``steps`` gives it a new total (:func:`resumed_config`)."""
     ckpt_path = Path(out) / "checkpoints" / "last.pt"
     if resume and ckpt_path.is_file():
-        config = SegmentTrainConfig.from_dict(load_segment_checkpoint(ckpt_path)["config"])
+        config = resumed_config(
+            SegmentTrainConfig.from_dict(load_segment_checkpoint(ckpt_path)["config"]), steps
+        )
     # The stage is exported with the config's margin: balls cut with another teach another reach.
     for name, balls in (("training", train), ("validation", val)):
         if balls is not None and balls.margin_factor != config.margin_factor:

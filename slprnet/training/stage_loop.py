@@ -53,6 +53,19 @@ def config_from_dict(cls: type[Config], data: Mapping[str, Any], what: str) -> C
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
+def resumed_config(config: Config, steps: int | None) -> Config:
+    """A resumed run's config with a new total of ``steps`` (None: as it was).
+
+    Why: a run on a machine slower than planned can be shortened, or a run that still improves extended,
+    without losing the steps it made; the cosine schedule follows the new total from the step it is at.
+    """
+    if steps is None:
+        return config
+    if steps < 1:
+        raise ValueError(f"a run needs at least one step, got {steps}")
+    return dataclasses.replace(config, steps=steps)  # type: ignore[type-var]
+
+
 def cosine_lr(lr: float, warmup_steps: int, steps: int, step: int) -> float:
     """The learning rate at ``step``: a linear warm-up, then a cosine decay to 2 % of ``lr``."""
     warm = min(1.0, (step + 1) / max(warmup_steps, 1))

@@ -87,6 +87,13 @@ def test_train_resume_export_and_serve(balls: Path, bins: Path, tmp_path: Path) 
     summary = json.loads(out)
     assert rc == 0 and summary["finished"] and summary["steps"] == TINY["steps"]
     assert 0.0 <= summary["val"]["all"]["median_iou"] <= 1.0
+    # A resumed run takes a new total of steps (and records it); a fresh run cannot be given one.
+    rc, out = run_cli([*base, "--resume", "--steps", str(TINY["steps"] + 4)])
+    assert rc == 0 and json.loads(out)["steps"] == TINY["steps"] + 4 and json.loads(out)["finished"]
+    assert json.loads((run / "config.json").read_text())["steps"] == TINY["steps"] + 4
+    fresh = ["segment", "train", "--train", str(balls), "--out", str(tmp_path / "fresh"), "--quiet"]
+    assert main([*fresh, "--config", str(config), "--steps", "5"]) == 2
+    assert not (tmp_path / "fresh").exists()
     assert main([*base, "--config", str(config)]) == 2  # a second run into the same folder is refused
 
     model = tmp_path / "model" / "slprnet.onnx"
