@@ -3,7 +3,8 @@ stage's per-instance rotation (the per-point head's, averaged over the instance'
 
     python benchmarks/model/rotation_stage.py [--model model_export/artifacts/slprnet.onnx]
         [--data data/test_single --data data/test_mixed] [--limit N] [--max-occlusion 0.5]
-        [--no-segment-stage] [--grow-segments] [--out benchmarks/out/rotation_stage/report.json]
+        [--no-segment-stage] [--grow-segments] [--segment-margin M]
+        [--out benchmarks/out/rotation_stage/report.json]
 
 The served path exactly: each bin goes through the model's :class:`~slprnet.pipeline.estimator.PoseEstimator`
 (network, clustering and the segment stage when the model has one, no ICP), each detected instance's
@@ -14,12 +15,18 @@ visible (occlusion at most ``--max-occlusion``). Errors are symmetry-aware
 (``slprnet.geometry.symmetry.rotation_error_deg``: the smallest angle over the class's group, the axis angle
 for revolution objects). Reported per class: median
 and share within 30 degrees of the top-1 hypothesis, share with any hypothesis within 30 degrees, the
-same for the first stage's rotation, and the median share of the part's stored points its segment holds.
+same for the first stage's rotation, the median share of the part's stored points its segment holds, the
+top-1's share within 30 degrees per band of that share (below 0.7, 0.7-0.9, above 0.9: what a short segment
+costs), and how far the first stage's centre lies from the true one (median and 75th percentile, in
+diameters: what the segment stage's ball must reach past the part). ``--segment-margin`` cuts the segment
+stage's balls with another margin than the one it was exported with (an experiment: the network never saw
+such balls).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -43,6 +50,20 @@ def _summary(errors: list[float]) -> dict[str, float]:
     return {"median_deg": float(np.median(e)), "within_30": float(np.mean(e < 30.0))}
 
 
+_COVERAGE_BANDS = (("below_0.7", 0.0, 0.7), ("0.7_to_0.9", 0.7, 0.9), ("above_0.9", 0.9, np.inf))
+
+
+def _by_coverage(top1: list[float], coverage: list[float]) -> dict[str, dict[str, float]]:
+    """Instances and the top-1's share within 30 degrees per band of segment coverage."""
+    err, cov = np.asarray(top1, dtype=np.float64), np.asarray(coverage, dtype=np.float64)
+    out = {}
+    for name, lo, hi in _COVERAGE_BANDS:
+        m = (cov >= lo) & (cov < hi)
+        if m.any():
+            out[name] = {"instances": int(m.sum()), "within_30": float(np.mean(err[m] < 30.0))}
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=default_model_path())
@@ -58,6 +79,9 @@ def main() -> None:
     parser.add_argument(
         "--no-segment-stage", action="store_true", help="the clusters' segments, not the segment stage's"
     )
+    parser.add_argument(
+        "--segment-margin", type=float, default=None, help="the segment stage's ball margin (x diameter)"
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/rotation_stage/report.json"))
     args = parser.parse_args()
     datasets = args.data or [Path("data/test_single"), Path("data/test_mixed")]
@@ -67,9 +91,14 @@ def main() -> None:
     )
     if estimator.rotation_stage is None:
         raise SystemExit(f"{args.model} has no rotation stage beside it")
+    if args.segment_margin is not None:
+        stage = estimator.segment_stage
+        if stage is None:
+            raise SystemExit("--segment-margin needs a model with a segment stage")
+        stage.info = dataclasses.replace(stage.info, margin_factor=args.segment_margin)
     names = list(estimator.model_info.class_names)
     rows: dict[str, dict[str, list[float]]] = {
-        n: {"top1": [], "any": [], "first": [], "coverage": []} for n in names
+        n: {"top1": [], "any": [], "first": [], "coverage": [], "centre": []} for n in names
     }
     detections = matched = 0
     stage_ms: list[float] = []
@@ -79,7 +108,9 @@ def main() -> None:
         roi = dataset_bin_roi(ds.manifest)
         n = len(ds) if args.limit is None else min(args.limit, len(ds))
         for s in range(n):
-            a = ds.read_arrays(s, ("points", "instance_id", "inst_R", "inst_class", "inst_occlusion"))
+            a = ds.read_arrays(
+                s, ("points", "instance_id", "inst_R", "inst_t", "inst_class", "inst_occlusion")
+            )
             pts = a["points"].astype(np.float64)
             result = estimator.estimate(pts.astype(np.float32), EstimateOptions(icp=False, roi=roi))
             start = time.perf_counter()
@@ -107,6 +138,8 @@ def main() -> None:
                 _, nearest = tree.query(inst.segment)
                 own = np.unique(nearest[a["instance_id"][nearest] == j])
                 row["coverage"].append(len(own) / max(int(np.sum(a["instance_id"] == j)), 1))
+                diameter = estimator.classes[inst.class_index - 1].diameter_m
+                row["centre"].append(float(np.linalg.norm(inst.t - a["inst_t"][j])) / diameter)
     report = {
         "model": str(args.model),
         "datasets": [str(d) for d in datasets],
@@ -115,6 +148,9 @@ def main() -> None:
         "hypotheses": estimator.config.hypotheses,
         "grow_segments": estimator.config.grow_segments,
         "segment_stage": estimator.segment_stage is not None,
+        "segment_margin": None
+        if estimator.segment_stage is None
+        else estimator.segment_stage.info.margin_factor,
         "detections": detections,
         "matched_visible": matched,
         "stage_ms_per_bin_median": float(np.median(stage_ms)) if stage_ms else None,
@@ -125,6 +161,13 @@ def main() -> None:
                 "stage_any_within_30": float(np.mean(np.asarray(r["any"]) < 30.0)) if r["any"] else None,
                 "first_stage": _summary(r["first"]),
                 "segment_coverage_median": float(np.median(r["coverage"])) if r["coverage"] else None,
+                "stage_top1_by_coverage": _by_coverage(r["top1"], r["coverage"]),
+                "centre_error_diameters": {
+                    "median": float(np.median(r["centre"])),
+                    "p75": float(np.percentile(r["centre"], 75)),
+                }
+                if r["centre"]
+                else None,
             }
             for name, r in rows.items()
         },

@@ -4,7 +4,6 @@ checkpoint when resuming, else ``--config`` or the defaults), progress lines, an
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Callable
@@ -54,16 +53,16 @@ def run_stage_training(
     """
     import torch
 
+    from slprnet.training.stage_loop import resumed_config
+
     torch.set_num_threads(max(1, args.threads))
-    if args.steps is not None and (not args.resume or args.steps < 1):
-        raise CliError(
-            f"--steps sets a resumed run's total: needs --resume and a count >= 1, got {args.steps}"
-        )
+    if args.steps is not None and not args.resume:
+        raise CliError("--steps sets a resumed run's total: it needs --resume")
     try:
         if args.resume:
-            config = config_of(load_checkpoint(args.out / "checkpoints" / "last.pt")["config"])
-            if args.steps is not None:
-                config = dataclasses.replace(config, steps=args.steps)
+            config = resumed_config(
+                config_of(load_checkpoint(args.out / "checkpoints" / "last.pt")["config"]), args.steps
+            )
         elif args.config:
             config = config_of(json.loads(args.config.read_text()))
         else:
