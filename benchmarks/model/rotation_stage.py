@@ -3,7 +3,7 @@ stage's per-instance rotation (the per-point head's, averaged over the instance'
 
     python benchmarks/model/rotation_stage.py [--model model_export/artifacts/slprnet.onnx]
         [--data data/test_single --data data/test_mixed] [--limit N] [--max-occlusion 0.5]
-        [--no-segment-stage] [--grow-segments] [--segment-margin M]
+        [--no-segment-stage] [--grow-segments] [--segment-margin M] [--segment-passes N]
         [--out benchmarks/out/rotation_stage/report.json]
 
 The served path exactly: each bin goes through the model's :class:`~slprnet.pipeline.estimator.PoseEstimator`
@@ -20,7 +20,7 @@ top-1's share within 30 degrees per band of that share (below 0.7, 0.7-0.9, abov
 costs), and how far the first stage's centre lies from the true one (median and 75th percentile, in
 diameters: what the segment stage's ball must reach past the part). ``--segment-margin`` cuts the segment
 stage's balls with another margin than the one it was exported with (an experiment: the network never saw
-such balls).
+such balls); ``--segment-passes`` sets how many times it cuts them (``PostprocessConfig.segment_passes``).
 """
 
 from __future__ import annotations
@@ -82,10 +82,16 @@ def main() -> None:
     parser.add_argument(
         "--segment-margin", type=float, default=None, help="the segment stage's ball margin (x diameter)"
     )
+    parser.add_argument(
+        "--segment-passes",
+        type=int,
+        default=PostprocessConfig.segment_passes,
+        help="balls cut per instance, each around the centre the last mask implies",
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/rotation_stage/report.json"))
     args = parser.parse_args()
     datasets = args.data or [Path("data/test_single"), Path("data/test_mixed")]
-    config = PostprocessConfig(grow_segments=args.grow_segments)
+    config = PostprocessConfig(grow_segments=args.grow_segments, segment_passes=args.segment_passes)
     estimator = load_estimator(
         args.model, threads=args.threads, config=config, segment_stage=not args.no_segment_stage
     )
@@ -148,6 +154,7 @@ def main() -> None:
         "hypotheses": estimator.config.hypotheses,
         "grow_segments": estimator.config.grow_segments,
         "segment_stage": estimator.segment_stage is not None,
+        "segment_passes": estimator.config.segment_passes,
         "segment_margin": None
         if estimator.segment_stage is None
         else estimator.segment_stage.info.margin_factor,

@@ -269,6 +269,10 @@ class PostprocessConfig:
             trained on the clusters' segments, did no better on them (``docs/tuning.md``).
         segment_margin_factor: the margin of that reach, for the error of the instance's centre (the
             segment stage's reach has its own, in its metadata).
+        segment_passes: times the segment stage cuts an instance's ball, each after the first around the
+            centre the previous mask implies (:mod:`~slprnet.pipeline.segments`): the first stage's centre
+            lies up to a quarter of a diameter off, and a ball around it misses the far end of an elongated
+            part. Each pass is one more batch through the segment network.
         icp: :class:`IcpConfig`.
     """
 
@@ -301,6 +305,7 @@ class PostprocessConfig:
     fallback_visibility_ratio: float = 0.8
     grow_segments: bool = False
     segment_margin_factor: float = 0.1
+    segment_passes: int = 3
     icp: IcpConfig = field(default_factory=IcpConfig)
 
     def __post_init__(self) -> None:
@@ -312,6 +317,8 @@ class PostprocessConfig:
             )
         if not 0.0 <= self.fallback_score <= 1.0:
             raise ValueError(f"fallback_score must lie in [0, 1], got {self.fallback_score}")
+        if self.segment_passes < 1:
+            raise ValueError(f"segment_passes must be >= 1, got {self.segment_passes}")
         if self.segment_margin_factor < 0:
             raise ValueError(f"segment_margin_factor must be >= 0, got {self.segment_margin_factor}")
         if self.fallback_visibility_ratio < 0:

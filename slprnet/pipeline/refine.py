@@ -87,6 +87,7 @@ class ModelSurface:
         self._mesh_arrays: tuple[np.ndarray, np.ndarray] | None = None
         self._lock = threading.Lock()
         self._typical: dict[tuple[float, int, float], float] = {}
+        self._centre_depths: dict[tuple[int, float], float] = {}
 
     def typical_visible(self, cos_min: float = 0.0, views: int = 64, distance_m: float = 0.6) -> float:
         """Median number of samples :meth:`visible` keeps over ``views`` rotations spread over SO(3), the
@@ -105,6 +106,32 @@ class ModelSurface:
         value = float(np.median(counts)) if len(counts) else 0.0
         with self._lock:
             self._typical[key] = value
+        return value
+
+    def typical_centre_depth(self, views: int = 64, distance_m: float = 0.6) -> float:
+        """Mean depth of the object's origin behind the centroid of the samples :meth:`visible` keeps, over
+        ``views`` rotations spread over SO(3), the object ``distance_m`` in front of the camera.
+
+        Why: a depth camera sees one side of a part, so the centroid of its observed points lies in front of
+        the part's centre by about this much whatever its pose; that centroid moved this far along the view
+        estimates the centre from the observed points alone. Computed once per ``(views, distance_m)``.
+        """
+        key = (int(views), float(distance_m))
+        with self._lock:
+            cached = self._centre_depths.get(key)
+        if cached is not None:
+            return cached
+        rotations = super_fibonacci_rotations(views)
+        centre = np.array([0.0, 0.0, distance_m])
+        masks = self.visible_many(rotations, np.tile(centre, (len(rotations), 1)))
+        depths = [
+            -float((R @ self.points[mask].mean(axis=0))[2])
+            for R, mask in zip(rotations, masks, strict=True)
+            if mask.any()
+        ]
+        value = float(np.mean(depths)) if depths else 0.0
+        with self._lock:
+            self._centre_depths[key] = value
         return value
 
     def visible(

@@ -4,8 +4,13 @@ Two sources, one per stage of the model: the first stage's cluster (every scene 
 its nearest sampled point, :func:`~slprnet.pipeline.rotation_stage.instance_segments`, optionally grown by
 the class's unclaimed samples in reach, :func:`~slprnet.pipeline.rotation_stage.grow_members`), and the
 segment stage's learned mask around the instance's centre (:mod:`~slprnet.pipeline.segment_stage`), which
-replaces the cluster's where it marks enough points. The pipeline asks for the clusters' segments of the
-whole frame and the learned ones a wave of searched parts at a time (:mod:`~slprnet.pipeline.search`).
+replaces the cluster's where it marks enough points. The first stage's centre can lie a quarter of a part's
+diameter off, so a ball around it misses the far end of a part; with ``segment_passes`` above one the ball
+is cut again around the centre the previous mask implies (its centroid moved along the view by the depth of
+the part's centre behind its visible side,
+:meth:`~slprnet.pipeline.refine.ModelSurface.typical_centre_depth`). The pipeline asks for the clusters'
+segments of the whole frame and the learned ones a wave of searched parts at a time
+(:mod:`~slprnet.pipeline.search`).
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ class Segmenter:
     Args:
         classes: the model's classes (index order).
         objects: their catalog objects by name (meshes read only when a segment reaches by a part's radius).
-        config: ``grow_segments`` and ``segment_margin_factor``.
+        config: ``grow_segments``, ``segment_margin_factor`` and ``segment_passes``.
         surfaces: the model surfaces the parts' radii are read from.
         segment_stage: the learned masks, or None (the clusters' segments only).
     """
@@ -59,6 +64,11 @@ class Segmenter:
             radius = float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
             self._radii[name] = radius
         return radius
+
+    def centre_depth_m(self, name: str) -> float:
+        """How far a ``name`` part's centre lies behind the centroid of its visible side, averaged over
+        poses (:meth:`~slprnet.pipeline.refine.ModelSurface.typical_centre_depth`)."""
+        return self.surfaces.get(self.objects[name]).typical_centre_depth()
 
     def clusters(
         self,
@@ -94,17 +104,25 @@ class Segmenter:
 
     def learned(self, cloud: SceneCloud, instances: Sequence[Instance]) -> list[Instance]:
         """The instances with the segment stage's masks as their segments (an instance the stage marks
-        too few points of keeps its own; all keep theirs without a segment stage)."""
+        too few points of keeps its own; all keep theirs without a segment stage). The instances' centres
+        are unchanged: the balls' centres of later passes serve the masks only."""
         if self.segment_stage is None or not instances:
             return list(instances)
-        masks = self.segment_stage.segments(
-            cloud.points,
-            np.stack([inst.t for inst in instances]),
-            [inst.class_index for inst in instances],
-            [self.classes[inst.class_index - 1].diameter_m for inst in instances],
-            [self.radius_m(inst.class_name) for inst in instances],
-            cloud.tree,
-        )
+        centres = np.stack([inst.t for inst in instances]).astype(np.float64)
+        classes = [inst.class_index for inst in instances]
+        diameters = [self.classes[c - 1].diameter_m for c in classes]
+        radii = [self.radius_m(inst.class_name) for inst in instances]
+        masks: list[np.ndarray | None] = [None] * len(instances)
+        for _ in range(self.config.segment_passes):
+            latest = self.segment_stage.segments(cloud.points, centres, classes, diameters, radii, cloud.tree)
+            for i, mask in enumerate(latest):
+                if mask is None:
+                    continue
+                masks[i] = mask
+                seen = mask.mean(axis=0)
+                distance = float(np.linalg.norm(seen))
+                if distance > 0:
+                    centres[i] = seen + seen / distance * self.centre_depth_m(instances[i].class_name)
         return [
             inst if own is None else inst.replace(segment=own)
             for inst, own in zip(instances, masks, strict=True)

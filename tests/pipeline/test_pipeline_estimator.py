@@ -439,8 +439,9 @@ class _CountedNearCentreMask:
 
 def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
     """Inside the search the segment stage runs a wave at a time: a pick request (one part, stop early)
-    cuts one ball, a whole frame one per part; the rotation stage sees those masks (every segment lies
-    within the ball's marked reach); without the search every instance's mask comes back."""
+    cuts one ball, a whole frame one per part, each ``segment_passes`` times; the rotation stage sees
+    those masks (every segment lies within the ball's marked reach); without the search every instance's
+    mask comes back."""
     from slprnet.pipeline.rotation_stage import RotationStage, RotationStageInfo, rotation_grid
     from slprnet.pipeline.segment_stage import SegmentStage, SegmentStageInfo
 
@@ -460,10 +461,11 @@ def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
     est, _ = make(scene, rotation_stage=stage, segment_stage=segments, workers=2)
     pts = scene[0].points
     picked = est.estimate(pts, EstimateOptions(max_instances=1, min_score=0.0, stop_early=True)).instances
-    assert len(picked) == 1 and masks.batches == [1]
+    passes = est.config.segment_passes
+    assert passes > 1 and len(picked) == 1 and masks.batches == [1] * passes
     masks.batches.clear()
     seen.clear()
-    assert len(est.estimate(pts).instances) == 3 and sum(masks.batches) == 3
+    assert len(est.estimate(pts).instances) == 3 and sum(masks.batches) == 3 * passes
     # Crops are in diameters: the masks (0.3 of one about the centre) reach less far than whole parts.
     masked_reach = max(float(np.linalg.norm(crop, axis=1).max()) for crop in seen)
     seen.clear()
@@ -471,7 +473,7 @@ def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
     assert masked_reach < 0.4 < max(float(np.linalg.norm(crop, axis=1).max()) for crop in seen)
     masks.batches.clear()
     detected = est.estimate(pts, EstimateOptions(icp=False)).instances
-    assert masks.batches == [3] and all(inst.segment is not None for inst in detected)
+    assert masks.batches == [3] * passes and all(inst.segment is not None for inst in detected)
 
 
 def test_priors_track_parts_that_stayed_and_search_the_rest(scene, searched: list[np.ndarray]) -> None:

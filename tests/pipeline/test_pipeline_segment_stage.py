@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 from scipy.spatial import cKDTree
 
+from slprnet.geometry.symmetry import Symmetry
+from slprnet.pipeline.refine import SurfaceCache
 from slprnet.pipeline.rotation_stage import grow_members
 from slprnet.pipeline.segment_stage import (
     SegmentStage,
@@ -67,10 +70,13 @@ def test_a_ball_is_centred_on_the_instance_scaled_and_looks_along_its_ray() -> N
 
 
 class _NearCentreMask:
-    """A stand-in network: marks the ball points within 0.25 diameters of the ball's centre."""
+    """A stand-in network: marks the ball points within ``reach`` diameters of the ball's centre."""
+
+    def __init__(self, reach: float = 0.25) -> None:
+        self.reach = reach
 
     def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
-        return 0.25 - np.linalg.norm(points, axis=2)
+        return self.reach - np.linalg.norm(points, axis=2)
 
 
 def test_segments_are_the_marked_points_of_each_ball_at_full_resolution() -> None:
@@ -98,3 +104,73 @@ def test_segment_stage_refuses_unknown_classes_and_reads_its_metadata() -> None:
         SegmentStageInfo.from_metadata({"class_names": '["bunny"]', "margin_factor": "0.1"})
     with pytest.raises(ValueError, match="malformed"):
         SegmentStageInfo.from_metadata({"class_names": "[", "ball_points": "8", "margin_factor": "0.1"})
+
+
+class _Ball:
+    """A sphere part (the catalog's object protocol: a name, surface samples, a mesh)."""
+
+    name = "ball"
+
+    def __init__(self, radius_m: float) -> None:
+        self.mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius_m)
+
+    def load_mesh(self) -> trimesh.Trimesh:
+        return self.mesh
+
+    def sample_surface_with_normals(self, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        points, faces = trimesh.sample.sample_surface_even(self.mesh, n, seed=seed)
+        return np.asarray(points), np.asarray(self.mesh.face_normals[faces])
+
+
+def test_a_camera_sees_a_sphere_s_near_half_whose_centroid_lies_half_a_radius_in_front() -> None:
+    # The centroid of a hemispherical shell lies r/2 from the centre; from 0.6 m a camera sees slightly
+    # less than the half of a 4 cm sphere, whose centroid lies a little farther in front.
+    surface = SurfaceCache(2000).get(_Ball(0.04))
+    depth = surface.typical_centre_depth()
+    assert 0.5 * 0.04 < depth < 0.54 * 0.04
+    assert surface.typical_centre_depth() == depth  # cached
+
+
+def test_later_passes_cut_the_ball_around_the_centre_the_last_mask_implies() -> None:
+    """A first-stage centre 0.3 diameters beside a sphere's: its ball misses the far side of what the
+    camera sees; each later pass is cut around the marked points' centroid moved back by the depth of
+    the centre behind the visible side, and takes in more of the part."""
+    from slprnet.pipeline.config import PostprocessConfig
+    from slprnet.pipeline.postprocess import ClassSpec
+    from slprnet.pipeline.refine import SceneCloud
+    from slprnet.pipeline.segments import Segmenter
+    from slprnet.pipeline.types import Instance
+
+    radius, diameter = 0.04, 0.08
+    part = _Ball(radius)
+    centre = np.array([0.0, 0.0, 0.7])
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(20000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    seen = centre + radius * directions[directions[:, 2] < 0]  # the near half, facing the camera
+    info = SegmentStageInfo(("ball",), ball_points=256, margin_factor=0.1)
+    # Every ball point is marked: what a ball takes in is what the pass's centre decides.
+    stage = SegmentStage(_NearCentreMask(reach=1.0), info, ["ball"])
+    instance = Instance(
+        class_name="ball",
+        class_index=1,
+        R=np.eye(3),
+        t=centre + np.array([0.3 * diameter, 0.0, 0.0]),
+        score=1.0,
+        visibility=1.0,
+        support=10,
+    )
+    classes = [ClassSpec(index=1, name="ball", symmetry=Symmetry.none(), diameter_m=diameter)]
+    covered = []
+    for passes in (1, 2, 3):
+        segmenter = Segmenter(
+            classes, {"ball": part}, PostprocessConfig(segment_passes=passes), SurfaceCache(2000), stage
+        )
+        (out,) = segmenter.learned(SceneCloud(seen), [instance])
+        np.testing.assert_array_equal(out.t, instance.t)  # the instance keeps its centre
+        assert out.segment is not None
+        covered.append(len(out.segment) / len(seen))
+    # Each pass moves the ball part of the way: the mask is what the last ball held.
+    assert covered[0] < 0.6 and covered[0] + 0.03 < covered[1] < covered[2] - 0.03
+    with pytest.raises(ValueError, match="segment_passes must be >= 1, got 0"):
+        PostprocessConfig(segment_passes=0)
