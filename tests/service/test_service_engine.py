@@ -102,7 +102,11 @@ def test_admission_refuses_beyond_queue(engine) -> None:
     """1 worker + 1 queue slot: of three simultaneous estimates, the third is refused at once."""
     scene = render_scene(1)
     gate = threading.Event()
-    blocker = engine.submit(lambda: (gate.wait(10), engine.estimator.estimate(scene.points))[1])
+    # Both estimates skip ICP and get a minute: what is tested is admission, and a loaded machine (a
+    # training job beside the suite) made a searched estimate outlast shorter waits.
+    blocker = engine.submit(
+        lambda: (gate.wait(10), engine.estimator.estimate(scene.points, EstimateOptions(icp=False)))[1]
+    )
     queued = engine.submit_cloud(scene.points, EstimateOptions(icp=False))
     try:
         deadline = time.monotonic() + 5
@@ -116,8 +120,8 @@ def test_admission_refuses_beyond_queue(engine) -> None:
         assert info.value.headers() == {"Retry-After": "1"}
     finally:
         gate.set()
-    assert blocker.result(10).instances is not None
-    assert queued.result(10).timing_ms["queue"] > 0
+    assert blocker.result(60).instances is not None
+    assert queued.result(60).timing_ms["queue"] > 0
     assert engine.admission.load_state() == {"running": 0, "queued": 0}
 
 
