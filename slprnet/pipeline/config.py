@@ -272,7 +272,8 @@ class PostprocessConfig:
         segment_passes: times the segment stage cuts an instance's ball, each after the first around the
             centre the previous mask implies (:mod:`~slprnet.pipeline.segments`): the first stage's centre
             lies up to a quarter of a diameter off, and a ball around it misses the far end of an elongated
-            part. Each pass is one more batch through the segment network.
+            part. Each pass is one more batch through the segment network, of the parts whose ball moved by
+            more than 0.02 diameters.
         icp: :class:`IcpConfig`.
     """
 

@@ -31,6 +31,11 @@ if TYPE_CHECKING:
     from slprnet.objects.catalog import ObjectSpec
 
 
+# A ball whose centre the last mask moves by less than this (x diameter) is not cut again: the next ball
+# would hold nearly the same points, and a pick request pays for each pass.
+_SETTLED = 0.02
+
+
 class Segmenter:
     """The segments of a model's instances.
 
@@ -113,16 +118,32 @@ class Segmenter:
         diameters = [self.classes[c - 1].diameter_m for c in classes]
         radii = [self.radius_m(inst.class_name) for inst in instances]
         masks: list[np.ndarray | None] = [None] * len(instances)
+        moving = list(range(len(instances)))
         for _ in range(self.config.segment_passes):
-            latest = self.segment_stage.segments(cloud.points, centres, classes, diameters, radii, cloud.tree)
-            for i, mask in enumerate(latest):
+            latest = self.segment_stage.segments(
+                cloud.points,
+                centres[moving],
+                [classes[i] for i in moving],
+                [diameters[i] for i in moving],
+                [radii[i] for i in moving],
+                cloud.tree,
+            )
+            still = []
+            for i, mask in zip(moving, latest, strict=True):
                 if mask is None:
-                    continue
+                    continue  # an empty ball or too few marked points: another ball would not differ
                 masks[i] = mask
                 seen = mask.mean(axis=0)
                 distance = float(np.linalg.norm(seen))
-                if distance > 0:
-                    centres[i] = seen + seen / distance * self.centre_depth_m(instances[i].class_name)
+                if distance == 0:
+                    continue
+                centre = seen + seen / distance * self.centre_depth_m(instances[i].class_name)
+                if np.linalg.norm(centre - centres[i]) > _SETTLED * diameters[i]:
+                    still.append(i)
+                centres[i] = centre
+            moving = still
+            if not moving:
+                break
         return [
             inst if own is None else inst.replace(segment=own)
             for inst, own in zip(instances, masks, strict=True)

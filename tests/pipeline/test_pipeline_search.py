@@ -8,6 +8,8 @@ everything after the network is real.
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from conftest import PeakedRotationNetwork, make, match
@@ -251,10 +253,17 @@ def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
     pts = scene[0].points
     picked = est.estimate(pts, EstimateOptions(max_instances=1, min_score=0.0, stop_early=True)).instances
     passes = est.config.segment_passes
-    assert passes > 1 and len(picked) == 1 and masks.batches == [1] * passes
+
+    def cut(first: int) -> bool:
+        """The wave's parts in the first pass, then at most as many in each later one (those whose ball
+        the mask moved), at most ``passes`` in all."""
+        b = masks.batches
+        return b[0] == first and 1 < len(b) <= passes and all(x >= y for x, y in itertools.pairwise(b))
+
+    assert passes > 1 and len(picked) == 1 and cut(1)
     masks.batches.clear()
     seen.clear()
-    assert len(est.estimate(pts).instances) == 3 and sum(masks.batches) == 3 * passes
+    assert len(est.estimate(pts).instances) == 3 and cut(3)
     # Crops are in diameters: the masks (0.3 of one about the centre) reach less far than whole parts.
     masked_reach = max(float(np.linalg.norm(crop, axis=1).max()) for crop in seen)
     seen.clear()
@@ -262,7 +271,7 @@ def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
     assert masked_reach < 0.4 < max(float(np.linalg.norm(crop, axis=1).max()) for crop in seen)
     masks.batches.clear()
     detected = est.estimate(pts, EstimateOptions(icp=False)).instances
-    assert masks.batches == [3] * passes and all(inst.segment is not None for inst in detected)
+    assert cut(3) and all(inst.segment is not None for inst in detected)
 
 
 def test_a_calibrated_model_scores_what_leaves_the_search_and_thresholds_on_it(scene) -> None:

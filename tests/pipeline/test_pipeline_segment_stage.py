@@ -74,8 +74,10 @@ class _NearCentreMask:
 
     def __init__(self, reach: float = 0.25) -> None:
         self.reach = reach
+        self.calls = 0
 
     def __call__(self, points: np.ndarray, view: np.ndarray, classes: np.ndarray) -> np.ndarray:
+        self.calls += 1
         return self.reach - np.linalg.norm(points, axis=2)
 
 
@@ -133,8 +135,9 @@ def test_a_camera_sees_a_sphere_s_near_half_whose_centroid_lies_half_a_radius_in
 
 def test_later_passes_cut_the_ball_around_the_centre_the_last_mask_implies() -> None:
     """A first-stage centre 0.3 diameters beside a sphere's: its ball misses the far side of what the
-    camera sees; each later pass is cut around the marked points' centroid moved back by the depth of
-    the centre behind the visible side, and takes in more of the part."""
+    camera sees; the second pass is cut around the marked points' centroid moved back by the depth of the
+    centre behind the visible side, and takes in more of the part; a ball the last mask moved by less than
+    0.02 diameters is not cut again."""
     from slprnet.pipeline.config import PostprocessConfig
     from slprnet.pipeline.postprocess import ClassSpec
     from slprnet.pipeline.refine import SceneCloud
@@ -150,7 +153,8 @@ def test_later_passes_cut_the_ball_around_the_centre_the_last_mask_implies() -> 
     seen = centre + radius * directions[directions[:, 2] < 0]  # the near half, facing the camera
     info = SegmentStageInfo(("ball",), ball_points=256, margin_factor=0.1)
     # Every ball point is marked: what a ball takes in is what the pass's centre decides.
-    stage = SegmentStage(_NearCentreMask(reach=1.0), info, ["ball"])
+    network = _NearCentreMask(reach=1.0)
+    stage = SegmentStage(network, info, ["ball"])
     instance = Instance(
         class_name="ball",
         class_index=1,
@@ -161,16 +165,23 @@ def test_later_passes_cut_the_ball_around_the_centre_the_last_mask_implies() -> 
         support=10,
     )
     classes = [ClassSpec(index=1, name="ball", symmetry=Symmetry.none(), diameter_m=diameter)]
-    covered = []
-    for passes in (1, 2, 3):
+    covered, calls = [], []
+    for passes in (1, 2, 8):
         segmenter = Segmenter(
             classes, {"ball": part}, PostprocessConfig(segment_passes=passes), SurfaceCache(2000), stage
         )
+        network.calls = 0
         (out,) = segmenter.learned(SceneCloud(seen), [instance])
         np.testing.assert_array_equal(out.t, instance.t)  # the instance keeps its centre
         assert out.segment is not None
         covered.append(len(out.segment) / len(seen))
-    # Each pass moves the ball part of the way: the mask is what the last ball held.
-    assert covered[0] < 0.6 and covered[0] + 0.03 < covered[1] < covered[2] - 0.03
+        calls.append(network.calls)
+    # Each pass moves the ball part of the way (a mask holds only what its ball held), until it holds all.
+    assert covered[0] < 0.55 and covered[0] + 0.04 < covered[1] < covered[2] - 0.3 and covered[2] > 0.99
+    assert calls == [1, 2, 8]
+    # Around the right centre the first mask implies that centre: no second ball is cut.
+    network.calls = 0
+    segmenter.learned(SceneCloud(seen), [instance.replace(t=centre)])
+    assert network.calls == 1
     with pytest.raises(ValueError, match="segment_passes must be >= 1, got 0"):
         PostprocessConfig(segment_passes=0)
