@@ -3,7 +3,7 @@ stage's per-instance rotation (the per-point head's, averaged over the instance'
 
     python benchmarks/model/rotation_stage.py [--model model_export/artifacts/slprnet.onnx]
         [--data data/test_single --data data/test_mixed] [--limit N] [--max-occlusion 0.5]
-        [--no-segment-stage] [--grow-segments] [--segment-margin M] [--segment-passes N]
+        [--no-segment-stage] [--grow-segments] [--segment-margin M] [--segment-passes N] [--true-segments]
         [--out benchmarks/out/rotation_stage/report.json]
 
 The served path exactly: each bin goes through the model's :class:`~slprnet.pipeline.estimator.PoseEstimator`
@@ -21,6 +21,9 @@ costs), and how far the first stage's centre lies from the true one (median and 
 diameters: what the segment stage's ball must reach past the part). ``--segment-margin`` cuts the segment
 stage's balls with another margin than the one it was exported with (an experiment: the network never saw
 such balls); ``--segment-passes`` sets how many times it cuts them (``PostprocessConfig.segment_passes``).
+Also reported: the median share of a segment's points that belong to its part (purity). With
+``--true-segments`` the stage's top-1 is taken on each matched part's ground-truth points instead (what a
+perfect segment would give; the other columns still describe the pipeline's segments).
 """
 
 from __future__ import annotations
@@ -88,6 +91,9 @@ def main() -> None:
         default=PostprocessConfig.segment_passes,
         help="balls cut per instance, each around the centre the last mask implies",
     )
+    parser.add_argument(
+        "--true-segments", action="store_true", help="top-1 on the matched parts' ground-truth points"
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/rotation_stage/report.json"))
     args = parser.parse_args()
     datasets = args.data or [Path("data/test_single"), Path("data/test_mixed")]
@@ -104,7 +110,7 @@ def main() -> None:
         stage.info = dataclasses.replace(stage.info, margin_factor=args.segment_margin)
     names = list(estimator.model_info.class_names)
     rows: dict[str, dict[str, list[float]]] = {
-        n: {"top1": [], "any": [], "first": [], "coverage": [], "centre": []} for n in names
+        n: {"top1": [], "any": [], "first": [], "coverage": [], "centre": [], "purity": []} for n in names
     }
     detections = matched = 0
     stage_ms: list[float] = []
@@ -137,6 +143,12 @@ def main() -> None:
                 truth = a["inst_R"][j]
                 errs = [rotation_error_deg(R, truth, symmetry) for R in per_class[inst.class_index]]
                 row = rows[inst.class_name]
+                row["purity"].append(purity)
+                if args.true_segments:
+                    own_points = pts[a["instance_id"] == j]
+                    (true_hyps,) = estimator.search.hypotheses([inst.replace(segment=own_points)], None)
+                    assert true_hyps is not None
+                    errs = [rotation_error_deg(R, truth, symmetry) for R in true_hyps[inst.class_index]]
                 row["top1"].append(errs[0])
                 row["any"].append(min(errs))
                 row["first"].append(rotation_error_deg(inst.R, truth, symmetry))
@@ -155,6 +167,7 @@ def main() -> None:
         "grow_segments": estimator.config.grow_segments,
         "segment_stage": estimator.segment_stage is not None,
         "segment_passes": estimator.config.segment_passes,
+        "true_segments": args.true_segments,
         "segment_margin": None
         if estimator.segment_stage is None
         else estimator.segment_stage.info.margin_factor,
@@ -168,6 +181,7 @@ def main() -> None:
                 "stage_any_within_30": float(np.mean(np.asarray(r["any"]) < 30.0)) if r["any"] else None,
                 "first_stage": _summary(r["first"]),
                 "segment_coverage_median": float(np.median(r["coverage"])) if r["coverage"] else None,
+                "segment_purity_median": float(np.median(r["purity"])) if r["purity"] else None,
                 "stage_top1_by_coverage": _by_coverage(r["top1"], r["coverage"]),
                 "centre_error_diameters": {
                     "median": float(np.median(r["centre"])),

@@ -28,6 +28,7 @@ the mug's turn about its near-axis with the handle hidden.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from typing import Protocol
 
 import numpy as np
@@ -86,8 +87,8 @@ class ModelSurface:
         self._raycaster: o3d.t.geometry.RaycastingScene | None = None
         self._mesh_arrays: tuple[np.ndarray, np.ndarray] | None = None
         self._lock = threading.Lock()
-        self._typical: dict[tuple[float, int, float], float] = {}
-        self._centre_depths: dict[tuple[int, float], float] = {}
+        # Per-object figures over typical views (typical_visible, typical_centre_depth), by their arguments.
+        self._typical: dict[tuple[object, ...], float] = {}
 
     def typical_visible(self, cos_min: float = 0.0, views: int = 64, distance_m: float = 0.6) -> float:
         """Median number of samples :meth:`visible` keeps over ``views`` rotations spread over SO(3), the
@@ -95,44 +96,48 @@ class ModelSurface:
 
         Computed once per ``(cos_min, views, distance_m)`` and cached.
         """
-        key = (float(cos_min), int(views), float(distance_m))
-        with self._lock:
-            cached = self._typical.get(key)
-        if cached is not None:
-            return cached
-        rotations = super_fibonacci_rotations(views)
-        centres = np.tile([0.0, 0.0, distance_m], (len(rotations), 1))
-        counts = np.count_nonzero(self.visible_many(rotations, centres, cos_min), axis=1)
-        value = float(np.median(counts)) if len(counts) else 0.0
-        with self._lock:
-            self._typical[key] = value
-        return value
+
+        def median_count() -> float:
+            counts = np.count_nonzero(self._typical_views(views, distance_m, cos_min)[1], axis=1)
+            return float(np.median(counts)) if len(counts) else 0.0
+
+        return self._cached(("visible", float(cos_min), int(views), float(distance_m)), median_count)
 
     def typical_centre_depth(self, views: int = 64, distance_m: float = 0.6) -> float:
         """Mean depth of the object's origin behind the centroid of the samples :meth:`visible` keeps, over
-        ``views`` rotations spread over SO(3), the object ``distance_m`` in front of the camera.
+        the rotations of :meth:`typical_visible`.
 
         Why: a depth camera sees one side of a part, so the centroid of its observed points lies in front of
         the part's centre by about this much whatever its pose; that centroid moved this far along the view
         estimates the centre from the observed points alone. Computed once per ``(views, distance_m)``.
         """
-        key = (int(views), float(distance_m))
-        with self._lock:
-            cached = self._centre_depths.get(key)
-        if cached is not None:
-            return cached
+
+        def mean_depth() -> float:
+            rotations, masks = self._typical_views(views, distance_m, 0.0)
+            depths = [
+                -float((R @ self.points[mask].mean(axis=0))[2])
+                for R, mask in zip(rotations, masks, strict=True)
+                if mask.any()
+            ]
+            return float(np.mean(depths)) if depths else 0.0
+
+        return self._cached(("centre_depth", int(views), float(distance_m)), mean_depth)
+
+    def _typical_views(self, views: int, distance_m: float, cos_min: float) -> tuple[np.ndarray, np.ndarray]:
+        """``views`` rotations spread over SO(3) and the :meth:`visible` masks of the object under them,
+        ``distance_m`` in front of the camera."""
         rotations = super_fibonacci_rotations(views)
-        centre = np.array([0.0, 0.0, distance_m])
-        masks = self.visible_many(rotations, np.tile(centre, (len(rotations), 1)))
-        depths = [
-            -float((R @ self.points[mask].mean(axis=0))[2])
-            for R, mask in zip(rotations, masks, strict=True)
-            if mask.any()
-        ]
-        value = float(np.mean(depths)) if depths else 0.0
+        centres = np.tile([0.0, 0.0, distance_m], (len(rotations), 1))
+        return rotations, self.visible_many(rotations, centres, cos_min)
+
+    def _cached(self, key: tuple[object, ...], compute: Callable[[], float]) -> float:
         with self._lock:
-            self._centre_depths[key] = value
-        return value
+            cached = self._typical.get(key)
+        if cached is None:
+            cached = compute()  # outside the lock: visible_many takes it
+            with self._lock:
+                self._typical[key] = cached
+        return cached
 
     def visible(
         self, R: np.ndarray, t: np.ndarray, cos_min: float = 0.0, tol_m: float = 5e-4, step: int = 1
