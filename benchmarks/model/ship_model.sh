@@ -71,6 +71,8 @@ TRAIN_DATA=${TRAIN_DATA:-data/train}
 CELL_CONFIG=${CELL_CONFIG:-configs/cell-finetune.json}
 STAGE_CONFIG=${STAGE_CONFIG:-configs/rotation-stage.json}
 CROPS=${CROPS:-runs/rotation}
+# The rotation stage's training bins (v0.9.0's: the clean ones; the cell bins can be added).
+CROP_TRAIN=${CROP_TRAIN:-"data/train_mixed data/train_single"}
 SEGMENT_RUN=${SEGMENT_RUN:-runs/segment/stage}
 SEGMENT_CONFIG=${SEGMENT_CONFIG:-configs/segment-stage.json}
 BALLS=${BALLS:-runs/segment}
@@ -193,7 +195,9 @@ fi
 
 if has crops; then
   mkdir -p "$CROPS"
-  "$SLPRNET" rotation crops --data data/train_mixed --data data/train_single --model "$CROPS_ONNX" \
+  crop_data=()
+  for d in $CROP_TRAIN; do crop_data+=(--data "$d"); done
+  "$SLPRNET" rotation crops "${crop_data[@]}" --model "$CROPS_ONNX" \
     --out "$CROPS/crops_train.npz" --threads 2 > "$CROPS/crops_train.json"
   "$SLPRNET" rotation crops --data data/val_mixed --model "$CROPS_ONNX" --out "$CROPS/crops_val.npz" \
     --threads 2 > "$CROPS/crops_val.json"

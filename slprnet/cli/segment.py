@@ -59,7 +59,9 @@ def _balls(args: argparse.Namespace) -> int:
     if args.margin < 0:
         raise CliError(f"--margin must be >= 0, got {args.margin}")
     try:
-        estimator = load_estimator(args.model, threads=args.threads)
+        # Without a segment stage: the balls are cut around the first stage's detections, which one
+        # already beside the model would only relabel through its masks (and cut its passes for nothing).
+        estimator = load_estimator(args.model, threads=args.threads, segment_stage=False)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
     names = list(estimator.model_info.class_names)
