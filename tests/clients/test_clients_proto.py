@@ -1,5 +1,6 @@
-"""The SDK's gRPC code is generated from the service's own .proto, is up to date, and coexists with the
-service's generated code in one process (one descriptor, shared by both)."""
+"""The SDK's gRPC code (generated from the service's own .proto, kept current by
+``tests/service/test_service_codegen.py``) coexists with the service's generated code in one process (one
+descriptor, shared by both)."""
 
 from __future__ import annotations
 
@@ -8,16 +9,6 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def test_generated_code_is_up_to_date() -> None:
-    out = subprocess.run(
-        [sys.executable, str(REPO / "clients" / "tools" / "gen_proto.py"), "--check"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert out.returncode == 0, out.stderr + out.stdout
 
 
 def test_descriptor_is_the_services() -> None:

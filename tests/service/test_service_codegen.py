@@ -6,12 +6,19 @@ import json
 import tempfile
 from pathlib import Path
 
+import pytest
+
 from service.tools import gen_openapi, gen_proto
 
 
-def test_generated_grpc_code_matches_the_proto() -> None:
-    stale = gen_proto.differences()
-    assert not stale, f"regenerate with `python -m service.tools.gen_proto`: {stale} differ"
+def test_generated_grpc_code_matches_the_proto(capsys: pytest.CaptureFixture[str]) -> None:
+    for target in gen_proto.TARGETS:
+        stale = gen_proto.differences(target)
+        assert not stale, (
+            f"{target.name}: regenerate with `python -m service.tools.gen_proto`: {stale} differ"
+        )
+    assert gen_proto.main(["--check"]) == 0
+    assert capsys.readouterr().out.count("is up to date") == len(gen_proto.TARGETS)
 
 
 def test_generation_is_reproducible_and_import_fixed() -> None:

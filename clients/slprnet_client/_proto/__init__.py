@@ -1,3 +1,3 @@
 """gRPC messages and stubs generated from service/proto/slprnet/v1/pose_estimation.proto; do not edit.
 
-Regenerate with ``python clients/tools/gen_proto.py``."""
+Regenerate with ``python -m service.tools.gen_proto``."""

@@ -1,4 +1,4 @@
-# Generated from service/proto/slprnet/v1/pose_estimation.proto by clients/tools/gen_proto.py; do not edit.
+# Generated from service/proto/slprnet/v1/pose_estimation.proto by python -m service.tools.gen_proto; do not edit.
 # ruff: noqa
 # mypy: ignore-errors
 # fmt: off
