@@ -32,13 +32,14 @@ lint: install
 typecheck: install
 	$(VENV)/bin/mypy slprnet service model_export clients/slprnet_client
 
-# The whole suite (CI's command), with the 25 slowest tests listed at the end.
+# The whole suite (CI's command) on both cores (pytest-xdist; a test file stays on one worker, so its
+# module fixtures are built once), with the 25 slowest tests listed at the end.
 test: install browser lint typecheck
-	$(VENV)/bin/python -m pytest -q -ra --durations=25
+	$(VENV)/bin/python -m pytest -q -ra -n 2 --dist loadfile --durations=25
 
 # The tiers are markers (pyproject.toml, tests/conftest.py): no server, no pybullet, nothing slow.
 test-fast: install lint
-	$(VENV)/bin/python -m pytest -q -ra -m "not server and not sim and not slow" --durations=10
+	$(VENV)/bin/python -m pytest -q -ra -n 2 --dist loadfile -m "not server and not sim and not slow" --durations=10
 
 demo: install
 	$(VENV)/bin/slprnet demo

@@ -3,8 +3,9 @@
 See :mod:`slprnet.pipeline.calibration` for what the calibration is.
 
 The model runs with its calibration off over the given datasets; each detection is matched to the ground
-truth by the Siléane protocol (the evaluation's own matching) and each class gets the logistic curve from
-its search fit to the share of correct poses. The file is written where ``--out`` says (to ship it with
+truth by the Siléane protocol (the evaluation's own matching) and each class gets the logistic model from
+its score features (:class:`~slprnet.pipeline.types.ScoreFeatures`: the search's fit and the evidence
+around the pose) to the share of correct poses. The file is written where ``--out`` says (to ship it with
 a model, ``MODEL_DIR/slprnet_calibration.json``); nothing is written when the fit fails.
 """
 
@@ -42,6 +43,11 @@ def register(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="the model card to record the calibration in (its score_calibration section)",
     )
+    parser.add_argument(
+        "--features",
+        default=None,
+        help="comma-separated score features the models take (default: all; 'fit' for a curve of the fit)",
+    )
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
     parser.set_defaults(handler=run)
 
@@ -66,10 +72,15 @@ def run(args: argparse.Namespace) -> int:
     from slprnet.evaluation.scores import THRESHOLDS
     from slprnet.evaluation.sileane_ap import IGNORED, TP
     from slprnet.pipeline.calibration import fit_calibration
+    from slprnet.pipeline.types import ScoreFeatures
     from slprnet.scenes.shard import ShardError, load_dataset
 
     if args.limit is not None and args.limit < 1:
         raise CliError(f"--limit must be at least 1, got {args.limit}")
+    use = None if args.features is None else tuple(n.strip() for n in args.features.split(",") if n.strip())
+    unknown = [n for n in use or () if n not in ScoreFeatures.names()]
+    if unknown or use == ():
+        raise CliError(f"--features: unknown {unknown}; the score features are {list(ScoreFeatures.names())}")
     if args.out.exists() and not args.overwrite:
         raise CliError(f"{args.out} exists; pass --overwrite to replace it")
     if not args.out.parent.is_dir():
@@ -90,24 +101,27 @@ def run(args: argparse.Namespace) -> int:
 
     detector = SlprnetDetector(estimator)
     classes: list[str] = []
-    fits: list[float] = []
+    features: list[ScoreFeatures] = []
     correct: list[bool] = []
     for path, dataset in zip(args.data, datasets, strict=True):
         total = len(dataset) if args.limit is None else min(args.limit, len(dataset))
         with tqdm(total=total, desc=f"calibrate {path.name}", unit="scene", file=sys.stderr) as bar:
             report = evaluate(detector, dataset, limit=args.limit, progress=_progress(bar))
         scored = report["_scored"]
-        for name, score, outcome in zip(scored.classes, scored.scores, scored.outcomes, strict=True):
-            if outcome != IGNORED:  # a pose of an instance too occluded to count is neither right nor wrong
+        for name, feats, outcome in zip(scored.classes, scored.features, scored.outcomes, strict=True):
+            # A pose of an instance too occluded to count is neither right nor wrong; one the search did
+            # not judge has no features (it is never calibrated either).
+            if outcome != IGNORED and feats is not None:
                 classes.append(name)
-                fits.append(score)
+                features.append(feats)
                 correct.append(outcome == TP)
     try:
         calibration = fit_calibration(
             names,
             classes,
-            fits,
+            features,
             correct,
+            use=use,
             fitted_on={
                 "data": [str(p) for p in args.data],
                 "scenes": [len(d) if args.limit is None else min(args.limit, len(d)) for d in datasets],
@@ -117,14 +131,20 @@ def run(args: argparse.Namespace) -> int:
         )
     except ValueError as exc:
         raise CliError(f"cannot fit a calibration: {exc}") from None
-    calibrated = [calibration.score(c, f) for c, f in zip(classes, fits, strict=True)]
+    fits = [f.fit for f in features]
+    calibrated = [calibration.score(c, f) for c, f in zip(classes, features, strict=True)]
     at_fit = {f"{t:g}": _precision(fits, correct, t) for t in THRESHOLDS}
     at_calibrated = {f"{t:g}": _precision(calibrated, correct, t) for t in THRESHOLDS}
     summary = {
         "out": str(args.out),
         "detections": len(fits),
         "classes": {
-            name: {"slope": round(c.slope, 4), "intercept": round(c.intercept, 4), "detections": c.detections}
+            name: {
+                "features": list(c.features),
+                "weights": [round(w, 4) for w in c.weights],
+                "intercept": round(c.intercept, 4),
+                "detections": c.detections,
+            }
             for name, c in calibration.classes.items()
         },
         "precision_at_fit": at_fit,

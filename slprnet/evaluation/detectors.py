@@ -168,7 +168,7 @@ class SlprnetDetector:
             options = dataclasses.replace(options, classes=known)
         result = self.estimator.estimate_depth(scene.depth, scene.camera, scene.depth_scale, options)
         return [
-            Detection(inst.class_name, inst.R, inst.t, float(inst.score))
+            Detection(inst.class_name, inst.R, inst.t, float(inst.score), inst.features)
             for inst in result.instances
             if inst.class_name in class_names
         ]

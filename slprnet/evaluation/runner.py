@@ -19,6 +19,7 @@ from slprnet.evaluation.scores import ScoredDetections, distractor_fraction, out
 from slprnet.evaluation.sileane_ap import FP, SceneMatch, average_precision, match_scene
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.geometry.symmetry import Symmetry, parse_symmetry
+from slprnet.pipeline.types import ScoreFeatures
 from slprnet.scenes.shard import Dataset, Scene
 
 MAX_OCCLUSION = 0.5
@@ -28,12 +29,14 @@ ADD_MODEL_POINTS = 1000
 
 @dataclass(frozen=True)
 class Detection:
-    """One detected instance: class name, pose ``T_camera_object`` (R (3,3), t (3,)) and score."""
+    """One detected instance: class name, pose ``T_camera_object`` (R (3,3), t (3,)), score, and what the
+    score was computed from (a method that says, e.g. SLPRNet's :class:`ScoreFeatures`; else None)."""
 
     class_name: str
     R: np.ndarray
     t: np.ndarray
     score: float
+    features: ScoreFeatures | None = None
 
 
 class Detector(Protocol):
@@ -169,7 +172,13 @@ def evaluate(
                     cloud_tree,
                 )
                 on_distractor[false] = share > 0.5
-            scored.add(name, [d.score for d in dets], outcome.tolist(), on_distractor.tolist())
+            scored.add(
+                name,
+                [d.score for d in dets],
+                outcome.tolist(),
+                on_distractor.tolist(),
+                [d.features for d in dets],
+            )
             a, s, k = _add_metrics(obj, dets, gt_R, gt_t, gt_occ <= MAX_OCCLUSION)
             tally.add_ok += a
             tally.adds_ok += s

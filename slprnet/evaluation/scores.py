@@ -14,7 +14,7 @@ matched by the Siléane protocol, :mod:`slprnet.evaluation.sileane_ap`):
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -22,6 +22,7 @@ import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from slprnet.evaluation.sileane_ap import FP, IGNORED, TP, SceneMatch
+from slprnet.pipeline.types import ScoreFeatures
 from slprnet.scenes.shard import Scene
 
 __all__ = [
@@ -67,12 +68,14 @@ def distractor_fraction(
 
 @dataclass
 class ScoredDetections:
-    """Every detection of a split: its class, score, outcome and whether it lies on a distractor."""
+    """Every detection of a split: its class, score, outcome, whether it lies on a distractor, and what
+    its score was computed from (:attr:`Detection.features <slprnet.evaluation.runner.Detection>`)."""
 
     classes: list[str]
     scores: list[float]
     outcomes: list[int]
     on_distractor: list[bool]
+    features: list[ScoreFeatures | None] = field(default_factory=list)
     frames: int = 0
     frames_with_distractors: int = 0
 
@@ -81,16 +84,24 @@ class ScoredDetections:
         return cls([], [], [], [])
 
     def add(
-        self, class_name: str, scores: Sequence[float], outcomes: Sequence[int], on_distractor: Sequence[bool]
+        self,
+        class_name: str,
+        scores: Sequence[float],
+        outcomes: Sequence[int],
+        on_distractor: Sequence[bool],
+        features: Sequence[ScoreFeatures | None] | None = None,
     ) -> None:
-        if not len(scores) == len(outcomes) == len(on_distractor):
+        features = [None] * len(scores) if features is None else list(features)
+        if not len(scores) == len(outcomes) == len(on_distractor) == len(features):
             raise ValueError(
                 f"got {len(scores)} scores, {len(outcomes)} outcomes, {len(on_distractor)} distractor flags"
+                f" and {len(features)} feature sets"
             )
         self.classes.extend(class_name for _ in scores)
         self.scores.extend(float(s) for s in scores)
         self.outcomes.extend(int(o) for o in outcomes)
         self.on_distractor.extend(bool(d) for d in on_distractor)
+        self.features.extend(features)
 
     def summary(self) -> dict[str, Any]:
         """The report's ``scores`` section (see the module docstring)."""

@@ -28,7 +28,7 @@ from slprnet.geometry.camera import CameraIntrinsics, DepthEncoding, depth_to_po
 from slprnet.pipeline.calibration import ScoreCalibration
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
-from slprnet.pipeline.model_info import ModelInfo, class_specs
+from slprnet.pipeline.model_info import ModelClasses, ModelInfo, class_specs
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
@@ -55,6 +55,7 @@ from slprnet.pipeline.types import (
     Instance,
     PosePrior,
     Refinement,
+    ScoreFeatures,
     Track,
 )
 
@@ -76,6 +77,7 @@ __all__ = [
     "PostprocessConfig",
     "Refinement",
     "Runner",
+    "ScoreFeatures",
     "Track",
 ]
 
@@ -165,13 +167,12 @@ class PoseEstimator:
         self.config = config if config is not None else PostprocessConfig()
         self.objects, self.classes = class_specs(model_info, objects)
         self.surfaces = SurfaceCache(self.config.icp.model_points, seed=0)
-        self.segmenter = Segmenter(self.classes, self.objects, self.config, self.surfaces, segment_stage)
+        model = ModelClasses(tuple(self.classes), self.objects, self.surfaces)
+        self.segmenter = Segmenter(model, self.config, segment_stage)
         self.workers = WorkerPool(workers)
         if calibration is not None:
             calibration.check_classes(model_info.class_names)
-        self.search = PoseSearch(
-            self.classes, self.objects, self.config, self.surfaces, self.workers, rotation_stage, calibration
-        )
+        self.search = PoseSearch(model, self.config, self.workers, rotation_stage, calibration)
 
     @property
     def segment_stage(self) -> SegmentStage | None:

@@ -21,6 +21,7 @@ from slprnet.pipeline.preprocess import roi_tuple
 
 if TYPE_CHECKING:
     from slprnet.objects.catalog import ObjectSpec
+    from slprnet.pipeline.refine import ModelSurface, SurfaceCache
 
 log = logging.getLogger(__name__)
 
@@ -217,3 +218,26 @@ def class_specs(
             )
         )
     return named, classes
+
+
+@dataclass(frozen=True)
+class ModelClasses:
+    """A model's classes as every step after the network sees them (the segmenter, the pose search).
+
+    Attributes:
+        specs: the :class:`ClassSpec` of each class, index ``i + 1`` at ``specs[i]``.
+        objects: the catalog object of each class name (its mesh gives the model samples).
+        surfaces: the objects' sampled model surfaces, one cache shared by the steps.
+    """
+
+    specs: tuple[ClassSpec, ...]
+    objects: Mapping[str, ObjectSpec]
+    surfaces: SurfaceCache
+
+    def spec(self, index: int) -> ClassSpec:
+        """The class of index ``index`` (``1..C``)."""
+        return self.specs[index - 1]
+
+    def surface(self, name: str) -> ModelSurface:
+        """The sampled model surface of class ``name``."""
+        return self.surfaces.get(self.objects[name])

@@ -188,6 +188,31 @@ class ModelSurface:
         pose, sample = np.nonzero(masks)
         origins = cameras[pose]
         dirs = points[sample] - origins
+        t_hit = self._cast(origins, dirs)
+        hidden = t_hit < 1.0 - tol_m / np.linalg.norm(dirs, axis=1)
+        masks[pose[hidden], sample[hidden]] = False
+        return masks
+
+    def in_silhouette(self, R: np.ndarray, t: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """Which camera-frame ``points`` (P, 3) lie on a ray from the camera (the origin) that meets the
+        model under pose ``(R, t)``: inside its outline in the image, whatever their depth.
+
+        Returns:
+            (P,) bool; without a mesh, every point (nothing to cast against).
+        """
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must have shape (P, 3), got {pts.shape}")
+        if self._mesh is None or not len(pts):
+            return np.ones(len(pts), dtype=bool)
+        R, t = np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
+        origin = -R.T @ t
+        dirs = pts @ R  # R^T p, object frame, unnormalised: the hit parameter is 1 at the point
+        return np.isfinite(self._cast(np.broadcast_to(origin, dirs.shape), dirs))
+
+    def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Hit parameters of object-frame rays on the mesh (inf where a ray misses)."""
+        assert self._mesh is not None
         rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
         with self._lock:
             if self._raycaster is None:
@@ -199,10 +224,7 @@ class ModelSurface:
                 scene = o3d.t.geometry.RaycastingScene()
                 scene.add_triangles(*(o3d.core.Tensor.from_numpy(a) for a in self._mesh_arrays))
                 self._raycaster = scene
-            t_hit = self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=1)["t_hit"].numpy()
-        hidden = t_hit < 1.0 - tol_m / np.linalg.norm(dirs, axis=1)
-        masks[pose[hidden], sample[hidden]] = False
-        return masks
+            return self._raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=1)["t_hit"].numpy()
 
 
 def sample_model_surface(mesh: trimesh.Trimesh, n_points: int, seed: int = 0) -> ModelSurface:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -20,14 +20,13 @@ from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline
 from slprnet.pipeline.depth_test import DepthSupport
 from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance, track_pose
+from slprnet.pipeline.model_info import ModelClasses
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import ClassSpec, suppress_duplicates
-from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache
+from slprnet.pipeline.refine import ModelSurface, SceneCloud
 from slprnet.pipeline.rotation_stage import RotationStage
+from slprnet.pipeline.score_features import score_features
 from slprnet.pipeline.types import Instance, PosePrior, Track
-
-if TYPE_CHECKING:
-    from slprnet.objects.catalog import ObjectSpec
 
 __all__ = ["PoseSearch"]
 
@@ -44,42 +43,38 @@ class PoseSearch:
     """The pose search over one model's classes.
 
     Args:
-        classes: the model's classes, index ``i + 1`` at ``classes[i]``.
-        objects: the catalog object of each class name (its mesh gives the model samples).
+        model: the model's classes (their surfaces are shared with the estimator's plain refinement).
         config: the pipeline's thresholds (:class:`PostprocessConfig`, its ``icp`` the search's).
-        surfaces: the objects' model samples, shared with the estimator's plain refinement.
         workers: the threads that search a frame's instances side by side.
         rotation_stage: the model's second stage, whose hypotheses start the search; None: uniform starts.
     """
 
     def __init__(
         self,
-        classes: Sequence[ClassSpec],
-        objects: Mapping[str, ObjectSpec],
+        model: ModelClasses,
         config: PostprocessConfig,
-        surfaces: SurfaceCache,
         workers: WorkerPool,
         rotation_stage: RotationStage | None = None,
         calibration: ScoreCalibration | None = None,
     ) -> None:
-        self.classes = list(classes)
-        self.class_index = {spec.name: spec.index for spec in self.classes}
-        self.objects = objects
+        self.model = model
+        self.class_index = {spec.name: spec.index for spec in model.specs}
         self.config = config
-        self.surfaces = surfaces
         self.workers = workers
         self.rotation_stage = rotation_stage
         self.calibration = calibration
 
-    def calibrated(self, inst: Instance) -> Instance:
-        """``inst`` scored by the calibration (the probability its pose is right), or as it is without one.
+    def calibrated(self, inst: Instance, scene: SceneCloud) -> Instance:
+        """``inst`` (scored by its fit) with its :class:`ScoreFeatures`, scored by the calibration (the
+        probability its pose is right), or by its fit without one.
 
         Only what leaves the search is calibrated: its own decisions (fallback, tracking, alternatives,
         merging duplicates) compare fits with fits.
         """
-        if self.calibration is None:
-            return inst
-        return inst.replace(score=self.calibration.score(inst.class_name, inst.score))
+        spec, surface = self.class_surface(inst.class_index)
+        features = score_features(inst, surface, scene, spec.diameter_m, self.config.icp.facing_cos)
+        score = inst.score if self.calibration is None else self.calibration.score(inst.class_name, features)
+        return inst.replace(score=score, features=features)
 
     def hypotheses(
         self, instances: Sequence[Instance], alternatives: Sequence[tuple[int, ...]] | None
@@ -95,7 +90,7 @@ class PoseSearch:
             if inst.segment is None or len(inst.segment) == 0:
                 continue
             for index in (inst.class_index, *others):
-                spec = self.classes[index - 1]
+                spec = self.model.spec(index)
                 rows.append((i, index))
                 segments.append(inst.segment)
                 indices.append(index)
@@ -137,7 +132,7 @@ class PoseSearch:
                 continue
             low = prior.searched_score < config.track_min_score
             index = self.class_index[prior.class_name]
-            radius = config.track_radius_factor * self.classes[index - 1].diameter_m
+            radius = config.track_radius_factor * self.model.spec(index).diameter_m
             for i, (inst, others) in enumerate(zip(instances, alternatives, strict=True)):
                 if index != inst.class_index and index not in others:
                     continue
@@ -156,8 +151,8 @@ class PoseSearch:
 
     def class_surface(self, index: int) -> tuple[ClassSpec, ModelSurface]:
         """Class ``index`` (1..C) and its object's model samples."""
-        spec = self.classes[index - 1]
-        return spec, self.surfaces.get(self.objects[spec.name])
+        spec = self.model.spec(index)
+        return spec, self.model.surface(spec.name)
 
     def settles_class(self, outcome: SearchOutcome, surface: ModelSurface) -> bool:
         """Whether the search's best fit confirms enough of its visible side that the instance's other
@@ -230,7 +225,7 @@ class PoseSearch:
         matched = self.match_priors(instances, alts, priors or ())
 
         def as_class(inst: Instance, index: int, surface: ModelSurface, result: tuple[Any, ...]) -> Instance:
-            spec = self.classes[index - 1]
+            spec = self.model.spec(index)
             R, t, refinement, support = result
             return inst.replace(
                 class_name=spec.name,
@@ -339,13 +334,21 @@ class PoseSearch:
                     best_area, best = area, as_class(inst, index, surface, result)
             return best, best_area
 
-        diameters = {spec.index: spec.diameter_m for spec in self.classes}
+        diameters = {spec.index: spec.diameter_m for spec in self.model.specs}
 
         def distinct(found: list[Instance]) -> list[Instance]:
             ranked = sorted(found, key=lambda inst: -inst.score)
             return suppress_duplicates(
                 ranked, diameters, self.config.nms_radius_factor, self.config.nms_across_classes
             )
+
+        # Each found pose is judged once, though a pick request's waves look at the parts found so far again.
+        judged: dict[int, Instance] = {}
+
+        def scored(inst: Instance) -> Instance:
+            if id(inst) not in judged:
+                judged[id(inst)] = self.calibrated(inst, scene)
+            return judged[id(inst)]
 
         jobs: list[_Job] = [
             (inst, others, match, None) for inst, others, match in zip(instances, alts, matched, strict=True)
@@ -385,7 +388,7 @@ class PoseSearch:
                 wave = jobs[start : start + min(self.workers.workers, missing)]
                 run(wave)
                 start += len(wave)
-                kept = [self.calibrated(inst) for inst in distinct([f for _, f in done])]
+                kept = [scored(inst) for inst in distinct([f for _, f in done])]
                 missing = count - sum(inst.score >= threshold for inst in kept)
         priors = [
             PosePrior(
@@ -401,5 +404,5 @@ class PoseSearch:
             for detected, found in done
         ]
         # Duplicates are merged by their fits (a decision of the search), then scored.
-        found = [self.calibrated(inst) for inst in distinct([f for _, f in done])]
+        found = [scored(inst) for inst in distinct([f for _, f in done])]
         return sorted(found, key=lambda inst: -inst.score), priors

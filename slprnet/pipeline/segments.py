@@ -16,20 +16,15 @@ segments of the whole frame and the learned ones a wave of searched parts at a t
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from slprnet.pipeline.config import PostprocessConfig
-from slprnet.pipeline.postprocess import ClassSpec
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache
+from slprnet.pipeline.model_info import ModelClasses
+from slprnet.pipeline.refine import SceneCloud
 from slprnet.pipeline.rotation_stage import grow_members, instance_segments
 from slprnet.pipeline.segment_stage import SegmentStage
 from slprnet.pipeline.types import Instance
-
-if TYPE_CHECKING:
-    from slprnet.objects.catalog import ObjectSpec
-
 
 # A ball whose centre the last mask moves by less than this (x diameter) is not cut again: the next ball
 # would hold nearly the same points, and a pick request pays for each pass.
@@ -40,25 +35,19 @@ class Segmenter:
     """The segments of a model's instances.
 
     Args:
-        classes: the model's classes (index order).
-        objects: their catalog objects by name (meshes read only when a segment reaches by a part's radius).
+        model: the model's classes (their surfaces give the parts' radii).
         config: ``grow_segments``, ``segment_margin_factor`` and ``segment_passes``.
-        surfaces: the model surfaces the parts' radii are read from.
         segment_stage: the learned masks, or None (the clusters' segments only).
     """
 
     def __init__(
         self,
-        classes: Sequence[ClassSpec],
-        objects: Mapping[str, ObjectSpec],
+        model: ModelClasses,
         config: PostprocessConfig,
-        surfaces: SurfaceCache,
         segment_stage: SegmentStage | None = None,
     ) -> None:
-        self.classes = list(classes)
-        self.objects = objects
+        self.model = model
         self.config = config
-        self.surfaces = surfaces
         self.segment_stage = segment_stage
         self._radii: dict[str, float] = {}
 
@@ -66,14 +55,14 @@ class Segmenter:
         """How far a point of a ``name`` part lies from its origin (its centre); read once per class."""
         radius = self._radii.get(name)
         if radius is None:
-            radius = float(np.linalg.norm(self.surfaces.get(self.objects[name]).points, axis=1).max())
+            radius = float(np.linalg.norm(self.model.surface(name).points, axis=1).max())
             self._radii[name] = radius
         return radius
 
     def centre_depth_m(self, name: str) -> float:
         """How far a ``name`` part's centre lies behind the centroid of its visible side, averaged over
         poses (:meth:`~slprnet.pipeline.refine.ModelSurface.typical_centre_depth`)."""
-        return self.surfaces.get(self.objects[name]).typical_centre_depth()
+        return self.model.surface(name).typical_centre_depth()
 
     def clusters(
         self,
@@ -101,7 +90,7 @@ class Segmenter:
                 [inst.class_index for inst in instances],
                 np.stack([inst.t for inst in instances]),
                 [
-                    self.radius_m(inst.class_name) + margin * self.classes[inst.class_index - 1].diameter_m
+                    self.radius_m(inst.class_name) + margin * self.model.spec(inst.class_index).diameter_m
                     for inst in instances
                 ],
             )
@@ -115,7 +104,7 @@ class Segmenter:
             return list(instances)
         centres = np.stack([inst.t for inst in instances]).astype(np.float64)
         classes = [inst.class_index for inst in instances]
-        diameters = [self.classes[c - 1].diameter_m for c in classes]
+        diameters = [self.model.spec(c).diameter_m for c in classes]
         radii = [self.radius_m(inst.class_name) for inst in instances]
         masks: list[np.ndarray | None] = [None] * len(instances)
         moving = list(range(len(instances)))

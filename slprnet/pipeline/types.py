@@ -101,6 +101,41 @@ class Refinement:
 NO_REFINEMENT = Refinement(method="none", fitness=None, inlier_rmse_m=None, converged=False)
 
 
+@dataclass(frozen=True)
+class ScoreFeatures:
+    """What the depth data says of one searched pose, the inputs of its score
+    (:func:`~slprnet.pipeline.score_features.score_features`; the score calibration maps them to the
+    probability that the pose is right, :mod:`~slprnet.pipeline.calibration`).
+
+    Attributes:
+        fit: the share of the part's visible side the depth data confirms, less the weighted violations
+            (the pose search's own score, in ``[0, 1]``).
+        continuation: area of scene surface that continues the part's visible side beyond its outline (at
+            its depth, just outside it), per unit of the visible side's area. A part lying on a pile
+            ends where its outline does; a pose fitted to a flat face of something larger (a box, a tray,
+            another part's side) has that face running on around it.
+        explained: share of the instance's segment (the points its stages gathered) within reach of the
+            posed model's surface: a pose that explains only part of what was segmented as the part is
+            suspect.
+        rmse: RMS distance of ICP's final correspondences, per diameter of the part (0 when not measured).
+    """
+
+    fit: float
+    continuation: float
+    explained: float
+    rmse: float
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """The features' names, in order (a calibration file's ``features``)."""
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    def values(self, names: Sequence[str]) -> list[float]:
+        """The named features' values (KeyError for an unknown name)."""
+        known = dataclasses.asdict(self)
+        return [float(known[name]) for name in names]
+
+
 @dataclass(frozen=True, eq=False)
 class Instance:
     """One detected object instance.
@@ -119,6 +154,8 @@ class Instance:
         members: the rows of the network's outputs (sampled points) that voted for the instance, or None.
         segment: ``(M_i, 3)`` the instance's share of the full-resolution cloud (each point labelled as its
             nearest sampled point, :func:`~slprnet.pipeline.rotation_stage.instance_segments`), or None.
+        features: what the depth data says of the searched pose (:class:`ScoreFeatures`), the inputs of
+            ``score``; None for a pose the search did not judge (``icp`` off, no search).
     """
 
     class_name: str
@@ -132,6 +169,7 @@ class Instance:
     track: Track | None = None
     members: np.ndarray | None = dataclasses.field(default=None, repr=False)
     segment: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    features: ScoreFeatures | None = None
 
     @property
     def tracked(self) -> bool:

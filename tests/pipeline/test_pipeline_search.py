@@ -275,21 +275,24 @@ def test_the_segment_stage_runs_for_the_parts_a_wave_searches(scene) -> None:
 
 
 def test_a_calibrated_model_scores_what_leaves_the_search_and_thresholds_on_it(scene) -> None:
-    """With a score calibration every searched instance is scored by its class's curve of its fit; the
-    order is the fit's, ``min_score`` and ``stop_early`` compare calibrated scores, and the priors for the
-    next frame keep the fit (tracking compares fits with fits)."""
+    """With a score calibration every searched instance is scored by its class's model of its score
+    features (here curves of the fit alone); the features hold the fit; ``min_score`` and ``stop_early``
+    compare calibrated scores, and the priors for the next frame keep the fit (tracking compares fits with
+    fits)."""
     pts = scene[0].points
     plain, _ = make(scene, workers=1)
     fits = plain.estimate(pts)
     # Curves that trust a bunny's fit less than a duck's.
-    curves = {"bunny": ClassCalibration(10.0, -10.0), "duck": ClassCalibration(10.0, -5.0)}
+    curves = {"bunny": ClassCalibration.of_fit(10.0, -10.0), "duck": ClassCalibration.of_fit(10.0, -5.0)}
     calibrated, _ = make(scene, workers=1, calibration=ScoreCalibration(curves))
     result = calibrated.estimate(pts)
     assert len(result.instances) == len(fits.instances) == 3
     by_place = {tuple(np.round(i.t, 3)): i for i in fits.instances}
     for inst in result.instances:
         fit = by_place[tuple(np.round(inst.t, 3))]
-        assert inst.score == pytest.approx(curves[inst.class_name](fit.score))
+        assert fit.features is not None and inst.features is not None
+        assert inst.features.fit == pytest.approx(fit.score) == pytest.approx(fit.features.fit)
+        assert inst.score == pytest.approx(curves[inst.class_name](fit.features))
     assert [i.score for i in result.instances] == sorted((i.score for i in result.instances), reverse=True)
     assert sorted(p.searched_score for p in result.priors) == pytest.approx(
         sorted(i.score for i in fits.instances)

@@ -9,6 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from slprnet.geometry.symmetry import Symmetry
+from slprnet.pipeline.model_info import ModelClasses
 from slprnet.pipeline.refine import SurfaceCache
 from slprnet.pipeline.rotation_stage import grow_members
 from slprnet.pipeline.segment_stage import (
@@ -167,9 +168,8 @@ def test_later_passes_cut_the_ball_around_the_centre_the_last_mask_implies() -> 
     classes = [ClassSpec(index=1, name="ball", symmetry=Symmetry.none(), diameter_m=diameter)]
     covered, calls = [], []
     for passes in (1, 2, 8):
-        segmenter = Segmenter(
-            classes, {"ball": part}, PostprocessConfig(segment_passes=passes), SurfaceCache(2000), stage
-        )
+        model = ModelClasses(tuple(classes), {"ball": part}, SurfaceCache(2000))
+        segmenter = Segmenter(model, PostprocessConfig(segment_passes=passes), stage)
         network.calls = 0
         (out,) = segmenter.learned(SceneCloud(seen), [instance])
         np.testing.assert_array_equal(out.t, instance.t)  # the instance keeps its centre
