@@ -13,9 +13,9 @@
    left to use. Run it again under ``taskset -c 0`` to see what one core takes.
 4. Judging one round of the pose search (what the camera sees of each of 79 poses of a bracket, with the
    model's self-occlusion, and the depth test of each against a rendered view): one call per pose
-   (:meth:`~slprnet.pipeline.refine.ModelSurface.visible`, :func:`~slprnet.pipeline.depth_test.depth_support`)
-   against one call for all (``visible_many``, ``depth_supports``, what the search uses); the counts are
-   checked equal.
+   (:meth:`~slprnet.pipeline.model_surface.ModelSurface.visible`,
+   :func:`~slprnet.pipeline.depth_test.depth_support`) against one call for all (``visible_many``,
+   ``depth_supports``, what the search uses); the counts are checked equal.
 
 Prints medians over ``--repeats`` runs.
 """
@@ -34,9 +34,9 @@ from sklearn.metrics import adjusted_rand_score
 from slprnet.geometry.rotations import super_fibonacci_rotations
 from slprnet.objects.catalog import load_catalog
 from slprnet.pipeline.depth_test import RayIndex, depth_support, depth_supports
+from slprnet.pipeline.model_surface import SurfaceCache
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import cluster_centres
-from slprnet.pipeline.refine import SurfaceCache
 
 REG = o3d.pipelines.registration
 

@@ -80,9 +80,9 @@ class IcpConfig:
             test more wrong poses to prefer, and it cost about twice the time for no gain
             (``docs/tuning.md``).
         search_self_occlusion: the search's ICP source and depth test use the model samples the camera
-            sees under each pose (:meth:`~slprnet.pipeline.refine.ModelSurface.visible`: facing it and not
-            hidden by the model itself, a ray cast against the mesh), as the refinement's final depth test
-            does; off, only the camera-facing ones (by their normals). Why: for a non-convex part (the
+            sees under each pose (:meth:`~slprnet.pipeline.model_surface.ModelSurface.visible`: facing it
+            and not hidden by the model itself, a ray cast against the mesh), as the refinement's final depth
+            test does; off, only the camera-facing ones (by their normals). Why: for a non-convex part (the
             bracket's inner faces, the bunny's ears) a facing sample hidden by the part itself reads as
             missing evidence, so the search ranked the true pose below wrong ones that the final test
             prefers (``docs/tuning.md``).
@@ -100,8 +100,8 @@ class IcpConfig:
             of its searched score); the coarse stages only cost time (``benchmarks/model/tracking.py``).
         score_view_fraction: a searched instance's score, the share of its visible side the depth data
             confirms, is taken over at least this fraction of the object's typical visible side (the
-            median over views, :meth:`~slprnet.pipeline.refine.ModelSurface.typical_visible`): a pose that
-            shows the camera a sliver only (a gear edge-on, fitted into another part's face) cannot score
+            median over views, :meth:`~slprnet.pipeline.model_surface.ModelSurface.typical_visible`): a pose
+            that shows the camera a sliver only (a gear edge-on, fitted into another part's face) cannot score
             high on a handful of confirmed samples (the UR5 demo picked such wrong edge-on gears). 0 turns
             it off; the ranking of correct poses hardly changes with it.
     """

@@ -29,6 +29,7 @@ from slprnet.pipeline.calibration import ScoreCalibration
 from slprnet.pipeline.config import IcpConfig, PostprocessConfig
 from slprnet.pipeline.deadline import Deadline, DeadlineExceeded
 from slprnet.pipeline.model_info import ModelClasses, ModelInfo, class_specs
+from slprnet.pipeline.model_surface import SurfaceCache
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import (
     OUTPUT_KEYS,
@@ -43,7 +44,7 @@ from slprnet.pipeline.preprocess import (
     resample_indices,
     validate_roi,
 )
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, refine_pose
+from slprnet.pipeline.refine import SceneCloud, refine_pose
 from slprnet.pipeline.rotation_stage import RotationStage
 from slprnet.pipeline.search import PoseSearch
 from slprnet.pipeline.segment_stage import SegmentStage

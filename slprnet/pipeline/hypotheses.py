@@ -31,15 +31,8 @@ import open3d as o3d
 from slprnet.geometry.symmetry import Symmetry
 from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.depth_test import DepthSupport, RayIndex, depth_support, depth_supports
-from slprnet.pipeline.refine import (
-    METHODS,
-    ModelSurface,
-    SceneCloud,
-    facing_masks,
-    point_cloud,
-    refine_pose,
-    scene_target,
-)
+from slprnet.pipeline.model_surface import ModelSurface, facing_masks
+from slprnet.pipeline.refine import METHODS, SceneCloud, point_cloud, refine_pose, scene_target
 from slprnet.pipeline.search_starts import offset_centres, start_rotations
 from slprnet.pipeline.types import Refinement
 

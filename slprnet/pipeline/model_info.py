@@ -21,7 +21,7 @@ from slprnet.pipeline.preprocess import roi_tuple
 
 if TYPE_CHECKING:
     from slprnet.objects.catalog import ObjectSpec
-    from slprnet.pipeline.refine import ModelSurface, SurfaceCache
+    from slprnet.pipeline.model_surface import ModelSurface, SurfaceCache
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from slprnet.pipeline.refine import ModelSurface, SceneCloud
+from slprnet.pipeline.model_surface import ModelSurface
+from slprnet.pipeline.refine import SceneCloud
 from slprnet.pipeline.types import Instance, ScoreFeatures
 
 __all__ = ["BAND", "ON_SURFACE", "score_features"]

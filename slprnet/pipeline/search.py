@@ -21,9 +21,10 @@ from slprnet.pipeline.deadline import Deadline
 from slprnet.pipeline.depth_test import DepthSupport
 from slprnet.pipeline.hypotheses import SearchOutcome, refine_search, search_instance, track_pose
 from slprnet.pipeline.model_info import ModelClasses
+from slprnet.pipeline.model_surface import ModelSurface
 from slprnet.pipeline.parallel import WorkerPool
 from slprnet.pipeline.postprocess import ClassSpec, suppress_duplicates
-from slprnet.pipeline.refine import ModelSurface, SceneCloud
+from slprnet.pipeline.refine import SceneCloud
 from slprnet.pipeline.rotation_stage import RotationStage
 from slprnet.pipeline.score_features import score_features
 from slprnet.pipeline.types import Instance, PosePrior, Track

@@ -8,8 +8,8 @@ replaces the cluster's where it marks enough points. The first stage's centre ca
 diameter off, so a ball around it misses the far end of a part; with ``segment_passes`` above one the ball
 is cut again around the centre the previous mask implies (its centroid moved along the view by the depth of
 the part's centre behind its visible side,
-:meth:`~slprnet.pipeline.refine.ModelSurface.typical_centre_depth`). The pipeline asks for the clusters'
-segments of the whole frame and the learned ones a wave of searched parts at a time
+:meth:`~slprnet.pipeline.model_surface.ModelSurface.typical_centre_depth`). The pipeline asks for the
+clusters' segments of the whole frame and the learned ones a wave of searched parts at a time
 (:mod:`~slprnet.pipeline.search`).
 """
 
@@ -61,7 +61,7 @@ class Segmenter:
 
     def centre_depth_m(self, name: str) -> float:
         """How far a ``name`` part's centre lies behind the centroid of its visible side, averaged over
-        poses (:meth:`~slprnet.pipeline.refine.ModelSurface.typical_centre_depth`)."""
+        poses (:meth:`~slprnet.pipeline.model_surface.ModelSurface.typical_centre_depth`)."""
         return self.model.surface(name).typical_centre_depth()
 
     def clusters(

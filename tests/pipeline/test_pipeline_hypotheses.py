@@ -12,14 +12,8 @@ from slprnet.geometry.symmetry import Symmetry, parse_symmetry
 from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.depth_test import DepthSupport, RayIndex, depth_support, depth_supports
 from slprnet.pipeline.hypotheses import search_and_refine, search_pose, track_pose
-from slprnet.pipeline.refine import (
-    ModelSurface,
-    SceneCloud,
-    SurfaceCache,
-    camera_facing,
-    facing_masks,
-    refine_pose,
-)
+from slprnet.pipeline.model_surface import ModelSurface, SurfaceCache, camera_facing, facing_masks
+from slprnet.pipeline.refine import SceneCloud, refine_pose
 from slprnet.pipeline.search_starts import fibonacci_directions, offset_centres, start_rotations
 
 # The pose of the part in the single-part views below.

@@ -14,7 +14,8 @@ from conftest import render
 from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
 from slprnet.geometry.symmetry import Symmetry, rotation_error_deg
 from slprnet.pipeline.config import IcpConfig
-from slprnet.pipeline.refine import SceneCloud, SurfaceCache, camera_facing, point_cloud, refine_pose
+from slprnet.pipeline.model_surface import SurfaceCache, camera_facing
+from slprnet.pipeline.refine import SceneCloud, point_cloud, refine_pose
 
 
 def perturb(R, t, deg, metres, seed):

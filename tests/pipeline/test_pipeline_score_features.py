@@ -12,7 +12,8 @@ from conftest import render
 
 from slprnet.geometry.rotations import axis_angle_to_matrix
 from slprnet.pipeline.calibration import CALIBRATION_FILENAME, ScoreCalibration
-from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache
+from slprnet.pipeline.model_surface import ModelSurface, SurfaceCache
+from slprnet.pipeline.refine import SceneCloud
 from slprnet.pipeline.score_features import score_features
 from slprnet.pipeline.types import Instance
 

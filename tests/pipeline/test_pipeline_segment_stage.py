@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from slprnet.geometry.symmetry import Symmetry
 from slprnet.pipeline.model_info import ModelClasses
-from slprnet.pipeline.refine import SurfaceCache
+from slprnet.pipeline.model_surface import SurfaceCache
 from slprnet.pipeline.rotation_stage import grow_members
 from slprnet.pipeline.segment_stage import (
     SegmentStage,

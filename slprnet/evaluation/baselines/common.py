@@ -26,7 +26,8 @@ from slprnet.evaluation.runner import Detection
 from slprnet.geometry.pose_distance import pose_distance_matrix
 from slprnet.objects.catalog import Catalog, ObjectSpec, load_catalog
 from slprnet.pipeline.config import IcpConfig
-from slprnet.pipeline.refine import ModelSurface, SceneCloud, SurfaceCache, refine_pose
+from slprnet.pipeline.model_surface import ModelSurface, SurfaceCache
+from slprnet.pipeline.refine import SceneCloud, refine_pose
 from slprnet.scenes.shard import Scene
 
 __all__ = [
