@@ -29,6 +29,7 @@ Version 1 files (``{"slope": a, "intercept": b}`` per class: a curve of the fit 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -272,9 +273,7 @@ def fit_calibration(
         if n >= MIN_CLASS_DETECTIONS and 0 < k < n:
             models[name] = _logistic(x[sel], ok[sel], names, n, k)
         else:
-            models[name] = ClassCalibration(
-                names, pooled.weights, pooled.intercept, pooled.center, pooled.scale, n, k
-            )
+            models[name] = dataclasses.replace(pooled, detections=n, true_positives=k)
     return ScoreCalibration(models, dict(fitted_on or {}))
 
 
