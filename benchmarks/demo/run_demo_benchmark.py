@@ -1,12 +1,13 @@
 """Bin clearing by the UR5 demo over seeded episodes, per tool: ``benchmarks/demo/run_demo_benchmark.py``.
 
 Runs demo episodes (``slprnet.demo.episode.run_episode``) on seeds 0, 1, 2, ... for each tool of
-``--tools`` (suction and the 2F-85 in one run by default) until at least ``--min-picks`` picks were
-attempted on at least ``--min-seeds`` seeds, then reports per tool the clearance (parts delivered over
-parts at the start), the success per attempt, why every part left was not taken, the time per pick split
-into perception, planning and motion, the pose errors and every failed pick with what the simulation saw
-(the tool on the part? lifted? the seal lost?). ``--also-simulated-poses`` runs the same seeds with the
-simulation's poses after the service's: the robot stack's own ceiling, in the same run.
+``--tools`` (suction, the 2F-85 and both on a tool changer, in one run by default) until at least
+``--min-picks`` picks were attempted on at least ``--min-seeds`` seeds, then reports per tool the
+clearance (parts delivered over parts at the start), the success per attempt, why every part left was
+not taken, the time per pick split into perception, planning and motion, the tool changes, the pose
+errors and every failed pick with what the simulation saw (the tool on the part? lifted? the seal lost?).
+``--also-simulated-poses`` runs the same seeds with the simulation's poses after the service's: the robot
+stack's own ceiling, in the same run.
 
 Pose sources:
 
@@ -83,6 +84,11 @@ def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
         "success_rate": round(successes / picks, 4) if picks else 0.0,
         "parts_left_by_reason": dict(sorted(left.items(), key=lambda kv: -kv[1])),
         "recoveries": {k: sum(r["recoveries"][k] for r in reports) for k in ("captures_again", "stirs")},
+        "tool_changes": sum(r.get("tool_changes", 0) for r in reports),
+        "picks_per_tool": {
+            t: sum(r.get("picks_per_tool", {}).get(t, 0) for r in reports)
+            for t in sorted({t for r in reports for t in r.get("picks_per_tool", {})})
+        },
         "stop_reasons": [r["stop_reason"][:200] for r in reports],
         "pose_errors_of_picked_targets": {
             "n": len(errors),
@@ -146,7 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--model", type=Path, help="ONNX model for the service started here (default: shipped)"
     )
-    parser.add_argument("--tools", default="suction,2f85", help="comma-separated tools (default both)")
+    parser.add_argument(
+        "--tools",
+        default="suction,2f85,changer",
+        help="comma-separated tools of slprnet.demo.robot_model.TOOL_SETS (default suction,2f85,changer)",
+    )
     parser.add_argument(
         "--robot-stack-only", action="store_true", help="simulation poses only, no perception"
     )
@@ -180,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     from slprnet.demo.episode import DemoConfig, run_episode
     from slprnet.demo.perception import ServicePoses, SimulatedPoses
     from slprnet.demo.pick_types import PickerConfig
-    from slprnet.demo.robot_model import TOOLS
+    from slprnet.demo.robot_model import TOOL_SETS
 
     try:
         changes = json.loads(args.picker)
@@ -188,8 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     except (json.JSONDecodeError, TypeError, AttributeError) as exc:
         parser.error(f"--picker: expected a JSON object of PickerConfig fields ({exc})")
     tools = [t.strip() for t in args.tools.split(",") if t.strip()]
-    if not tools or any(t not in TOOLS for t in tools):
-        parser.error(f"--tools: expected some of {', '.join(TOOLS)}, got {args.tools!r}")
+    if not tools or any(t not in TOOL_SETS for t in tools):
+        parser.error(f"--tools: expected some of {', '.join(TOOL_SETS)}, got {args.tools!r}")
     lo, _, hi = args.parts.partition("-")
     n_parts = (int(lo), int(hi or lo))
     objects = tuple(o.strip() for o in args.objects.split(",") if o.strip())

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from slprnet.cli.errors import CliError
+from slprnet.demo.robot_model import TOOL_SETS
 
 
 def _parts(text: str) -> tuple[int, int]:
@@ -69,9 +70,10 @@ def register(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--tool",
-        choices=("suction", "2f85"),
+        choices=tuple(TOOL_SETS),
         default=None,
-        help="the robot's tool: a 16 mm bellows suction cup or the Robotiq 2F-85"
+        help="the robot's tool: a 16 mm or 10 mm bellows suction cup, the Robotiq 2F-85, or all three on a"
+        " tool changer"
         " (default: slprnet.demo.episode.DemoConfig.tool)",
     )
     parser.add_argument("--gui", action="store_true", help="show pybullet's GUI (needs a display)")

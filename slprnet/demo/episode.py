@@ -48,7 +48,7 @@ from slprnet.demo.episode_report import (
 from slprnet.demo.perception import Perception
 from slprnet.demo.pick_types import PickerConfig
 from slprnet.demo.picking import Picker
-from slprnet.demo.robot_model import TOOLS
+from slprnet.demo.robot_model import TOOL_CHANGE_S, TOOL_SETS
 from slprnet.demo.world import BinPickingCell, Capture
 from slprnet.geometry.transforms import invert_transform
 
@@ -72,12 +72,15 @@ class DemoConfig:
         seed: seeds the bin, the sensor noise and the planner.
         objects: part classes dropped into the bin (default: every class of the pose source).
         n_parts: ``(min, max)`` parts dropped.
-        min_score: detections below this score are not picked (still avoided). In two demo benchmarks
-            of v0.2 with a threshold of 0.3 and 0.5 (53 picks of mixed bins), the poses of the targets
-            picked were correct for 0 of 6 below 0.5, 3 of 5 in [0.5, 0.6) and 40 of 42 from 0.6 up.
+        min_score: detections below this score are not picked (still avoided): the service's score is
+            its calibrated probability that the pose is right, so a wrong pose rarely wastes an attempt.
         max_stuck: recovery rounds (capture again, then stir the pile) allowed in a row when no pick is
             feasible; then the episode stops.
-        tool: the robot's tool, ``"suction"`` or ``"2f85"`` (:data:`~slprnet.demo.robot_model.TOOLS`).
+        tool: the robot's tool, ``"suction"`` (the 16 mm cup), ``"suction10"`` (a 10 mm cup) or
+            ``"2f85"``, or ``"changer"``: a quick changer with a rack of all three, the 16 mm cup mounted
+            first (:data:`~slprnet.demo.robot_model.TOOL_SETS`). Each pick is planned with the tools
+            in the rack's order (its order of preference) until one has a feasible pick; a pick after a
+            change books :data:`~slprnet.demo.robot_model.TOOL_CHANGE_S` of motion for it.
         snapshots: render snapshots for the strip and the GIF.
         gui: show pybullet's GUI.
     """
@@ -98,8 +101,8 @@ class DemoConfig:
         lo, hi = self.n_parts
         if not 1 <= lo <= hi:
             raise ValueError(f"n_parts must be 1 <= min <= max, got {self.n_parts}")
-        if self.tool not in TOOLS:
-            raise ValueError(f"unknown tool {self.tool!r}; expected one of {', '.join(TOOLS)}")
+        if self.tool not in TOOL_SETS:
+            raise ValueError(f"unknown tool {self.tool!r}; expected one of {', '.join(TOOL_SETS)}")
 
 
 def demo_scene_config(objects: Sequence[Any]) -> Any:
@@ -159,7 +162,12 @@ def run_episode(
     started = time.perf_counter()
     cell = BinPickingCell(objects, scene_config, gui=config.gui, tool=config.tool)
     try:
-        picker = Picker(cell, specs, picker_config, seed=config.seed)
+        # One planner and executor per tool, each made with its arm mounted; the first tool's last, so
+        # that it is mounted at its home when the episode starts.
+        pickers: dict[str, Picker] = {}
+        for tool in reversed(list(cell.robots)):
+            cell.mount(tool)
+            pickers[tool] = Picker(cell, specs, picker_config, seed=config.seed)
         n_parts = int(rng.integers(config.n_parts[0], config.n_parts[1] + 1))
         cell.fill(n_parts, rng)
         frames: list[npt.NDArray[np.uint8]] = []
@@ -188,7 +196,8 @@ def run_episode(
             # Low-score detections are not collision bodies: most are misplaced poses of parts detected better
             # elsewhere (or of nothing), and as bodies they blocked every grasp near them (measured: 2 picks
             # in 5 seeds). The tool's sweep is still checked against the observed cloud itself.
-            plan, log = picker.plan(candidates, capture.points_world()) if candidates else (None, [])
+            plan, log, changed = _plan_with_tools(cell, pickers, candidates, capture.points_world())
+            picker = pickers[cell.tool]
             last = (capture, seen, log)
             frame = len(attempts) + 1
             draw_camera(
@@ -238,6 +247,10 @@ def run_episode(
             motion_wall = time.perf_counter() - t_motion
             delivered = [p for p in cell.parts_in_tote() if p.body not in before]
             pick = pick_entry(index, plan, seen, capture, specs, matched, result, delivered, motion_wall)
+            pick["tool"] = cell.tool
+            if changed:
+                pick["tool_change_s"] = TOOL_CHANGE_S
+                pick["sim_time_s"] = round(pick["sim_time_s"] + TOOL_CHANGE_S, 2)
             details.append(pick)
             if on_pick is not None:
                 on_pick(pick)
@@ -248,6 +261,8 @@ def run_episode(
         report: dict[str, Any] = {
             "mode": getattr(poses, "mode", "custom"),
             "tool": config.tool,
+            "tool_changes": sum(1 for d in details if "tool_change_s" in d),
+            "picks_per_tool": {t: sum(1 for d in details if d["tool"] == t) for t in cell.robots},
             "picks": len(details),
             "successes": successes,
             "success_rate": round(successes / len(details), 4) if details else 0.0,
@@ -285,3 +300,41 @@ def run_episode(
         end_episode = getattr(poses, "end_episode", None)
         if end_episode is not None:
             end_episode()
+
+
+def _plan_with_tools(
+    cell: BinPickingCell,
+    pickers: dict[str, Picker],
+    candidates: Sequence[Any],
+    cloud: FloatArray,
+) -> tuple[Any, list[dict[str, Any]], bool]:
+    """A pick with the first tool of the cell's rack that has one (a tool taken from the rack starts at
+    its home): ``(plan or None, the targets' log, whether the mounted tool changed)``.
+
+    The rack's order is the order of preference: the suction cup succeeds more often per attempt than
+    the fingers, which is worth a change. A target's reason in the log names every tool tried on it
+    when there are several; with no plan the tool mounted before stays mounted.
+    """
+    if not candidates:
+        return None, [], False
+    mounted, q_mounted = cell.tool, cell.robot.q()
+    logs: dict[str, list[dict[str, Any]]] = {}
+    for tool in cell.robots:
+        if tool != cell.tool:
+            cell.mount(tool, q_mounted if tool == mounted else pickers[tool].home_q)
+        plan, logs[tool] = pickers[tool].plan(candidates, cloud)
+        if plan is not None:
+            return plan, logs[tool], tool != mounted
+    cell.mount(mounted, q_mounted)
+    if len(logs) == 1:
+        return None, logs[mounted], False
+    merged: dict[Any, dict[str, Any]] = {}
+    for tool, entries in logs.items():
+        for entry in entries:
+            if entry["target"] in merged:
+                kept = merged[entry["target"]]
+                kept["reason"] = f"{kept['reason']}; {tool}: {entry['reason']}"
+                kept["grasps_tried"] += entry["grasps_tried"]
+            else:
+                merged[entry["target"]] = {**entry, "reason": f"{tool}: {entry['reason']}"}
+    return None, list(merged.values()), False

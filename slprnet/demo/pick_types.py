@@ -61,6 +61,8 @@ class PickerConfig:
             face the camera sees, not one the estimate supposes).
         suction_site_tolerance_m: a suction site must seal with the lip this far off it in any direction
             (the estimated pose's error: a site that seals only where it is exactly fails on a real pose).
+            2 mm is of the order of the service's translation error on the small parts; the gear's face
+            between its bore and its teeth has no such site for the 16 mm cup, so gears go to the fingers.
     """
 
     approach_m: float = 0.08
@@ -85,7 +87,7 @@ class PickerConfig:
     suction_design_acceleration_m_s2: float = 3.0
     suction_min_hold_margin: float = 0.2
     min_seen_points: int = 6
-    suction_site_tolerance_m: float = 0.001
+    suction_site_tolerance_m: float = 0.002
 
 
 @dataclasses.dataclass

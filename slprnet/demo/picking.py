@@ -26,7 +26,7 @@ from slprnet.demo.finger_planning import FingerPlanner
 from slprnet.demo.pick_planning import PickPlanner
 from slprnet.demo.pick_types import REST_Q, ExecutionResult, ObservedPart, PickerConfig, PickPlan
 from slprnet.demo.planning import plan_joint_path, straight_line_path
-from slprnet.demo.robot_model import FINGER_CLOSED, FINGER_OPEN
+from slprnet.demo.robot_model import CUPS, FINGER_CLOSED, FINGER_OPEN, TOOLS
 from slprnet.demo.suction_planning import SuctionPlanner
 from slprnet.demo.world import BinPickingCell
 
@@ -43,12 +43,12 @@ def make_planner(
     seed: int,
     rng: np.random.Generator,
 ) -> PickPlanner:
-    """The planner of ``tool`` (``"suction"`` or ``"2f85"``)."""
-    if tool == "suction":
+    """The planner of ``tool`` (a suction tool of :data:`~slprnet.demo.robot_model.CUPS` or ``"2f85"``)."""
+    if tool in CUPS:
         return SuctionPlanner(cell, specs, config, seed, rng)
     if tool == "2f85":
         return FingerPlanner(cell, specs, config, seed, rng)
-    raise ValueError(f"unknown tool {tool!r}; expected suction or 2f85")
+    raise ValueError(f"unknown tool {tool!r}; expected one of {', '.join(TOOLS)}")
 
 
 class Picker:
@@ -79,7 +79,7 @@ class Picker:
         self.planner = make_planner(self.tool, cell, self.specs, self.config, self.seed, self.rng)
         self._stirs = 0
         self.suction = None
-        if self.tool == "suction":
+        if self.tool in CUPS:
             from slprnet.demo.suction_grip import SuctionGrip
 
             self.suction = SuctionGrip(cell, cell.robot.model.cup)

@@ -90,7 +90,8 @@ class Robot:
     # -- state ---------------------------------------------------------------------------------------
 
     def reset(self, q: npt.ArrayLike, finger: float = FINGER_OPEN) -> None:
-        """Teleport the arm to ``q`` (6,) and the gripper to ``finger``; only before the episode starts."""
+        """Teleport the arm to ``q`` (6,) and the gripper to ``finger``; only before the episode starts or
+        when a tool changer mounts this arm's tool."""
         p, cid = self.p, self.cid
         for j, v in zip(self.arm, np.asarray(q, dtype=np.float64), strict=True):
             p.resetJointState(self.body, j, float(v), physicsClientId=cid)

@@ -1,5 +1,7 @@
 """The UR5e arm with its tool (a Robotiq 2F-85 gripper or a suction cup): URDF, names, limits, loading.
 
+A cell with a tool changer loads the arm once per tool (:data:`TOOL_SETS`).
+
 Conventions: metres, radians, seconds; world frame of the bin (:mod:`slprnet.scenes.container`: origin at
 the centre of the bin floor's top face, z up). Poses are 4x4 ``T_world_frame`` matrices; pybullet
 quaternions are ``(x, y, z, w)`` as everywhere in the project.
@@ -33,9 +35,12 @@ from slprnet.demo.suction import SuctionCup
 
 __all__ = [
     "ARM_JOINTS",
+    "CUPS",
     "GRIPPER_MAX_OPENING_M",
     "HOME_Q",
     "TOOLS",
+    "TOOL_CHANGE_S",
+    "TOOL_SETS",
     "RobotModel",
     "compose_robot_urdf",
     "joint_indices",
@@ -70,8 +75,20 @@ TCP_LINK = "tcp"
 # The suction tool's bellows cup: soft, it gives way to parts (it still collides with the cell).
 CUP_LINK = GRIPPER_PREFIX + "cup"
 EXTENSION_LINK = "tool_extension"
+# The suction tools' cups by tool name: the 16 mm bellows cup, and a 10 mm cup for small flat faces that
+# the 16 mm lip covers only with no room for a pose's error (the gear's face between its bore and teeth).
+CUPS = {
+    "suction": SuctionCup(),
+    "suction10": SuctionCup(radius_m=0.005, compliance_m=0.002, cup_height_m=0.014, stem_radius_m=0.004),
+}
 # The tools the demo's robot carries (:func:`compose_robot_urdf`).
-TOOLS = ("suction", "2f85")
+TOOLS = (*CUPS, "2f85")
+# What a cell may be equipped with: one tool, or a quick changer with a rack of tools, the first
+# mounted at the start (:meth:`slprnet.demo.world.BinPickingCell.mount`).
+TOOL_SETS = {**{t: (t,) for t in TOOLS}, "changer": ("suction", "suction10", "2f85")}
+# One change at the rack: the arm's trip there and back and the changer's swap (a pneumatic quick
+# changer locks in about a second; the trips dominate).
+TOOL_CHANGE_S = 6.0
 # Depth of the tcp below the gripper's base: the centre of the finger pads when closed on a part.
 TCP_DEPTH_M = 0.14
 FINGER_OPEN = 0.0
@@ -162,9 +179,9 @@ def compose_robot_urdf(
         extension_m: length of the tool extension (0 = tool on the flange; default 0.15 m for the 2F-85,
             none for the suction tool, whose long stem reaches the bin's floor by itself).
         extension_radius_m: its radius.
-        tool: ``"2f85"`` (the Robotiq 2F-85 of airo-models) or ``"suction"`` (a vacuum generator, stem
-            and bellows cup built from cylinders: :class:`~slprnet.demo.suction.SuctionCup`).
-        cup: the suction cup's geometry (default :class:`~slprnet.demo.suction.SuctionCup`).
+        tool: ``"2f85"`` (the Robotiq 2F-85 of airo-models) or a suction tool of :data:`CUPS` (a vacuum
+            generator, stem and bellows cup built from cylinders: :class:`~slprnet.demo.suction.SuctionCup`).
+        cup: the suction cup's geometry (default: the tool's in :data:`CUPS`).
 
     Returns:
         ``out_path``.
@@ -172,7 +189,7 @@ def compose_robot_urdf(
     if tool not in TOOLS:
         raise ValueError(f"unknown tool {tool!r}; expected one of {', '.join(TOOLS)}")
     if extension_m is None:
-        extension_m = 0.0 if tool == "suction" else 0.15
+        extension_m = 0.0 if tool in CUPS else 0.15
     if extension_m < 0:
         raise ValueError(f"extension_m must be >= 0, got {extension_m}")
     airo = _airo_dir()
@@ -186,8 +203,8 @@ def compose_robot_urdf(
         _cylinder(ext, extension_radius_m, extension_m, extension_m / 2, "0.6 0.6 0.65 1")
     _small_inertial(ext, mass=0.3)
     _fixed_joint(robot, "tool0-extension", "tool0", EXTENSION_LINK, 0.0)
-    if tool == "suction":
-        _suction_tool(robot, cup or SuctionCup(), extension_m)
+    if tool in CUPS:
+        _suction_tool(robot, cup or CUPS[tool], extension_m)
     else:
         _robotiq_2f85(robot, airo, extension_m)
     for link in robot.iter("link"):
@@ -274,7 +291,7 @@ class RobotModel:
     ) -> RobotModel:
         """Compose the URDF with ``tool`` (:data:`TOOLS`) into ``directory`` (a temporary one by default)."""
         root = Path(directory) if directory is not None else Path(tempfile.mkdtemp(prefix="slprnet-robot-"))
-        cup = cup or SuctionCup()
+        cup = cup or CUPS.get(tool, SuctionCup())
         urdf = compose_robot_urdf(root / f"ur5e_{tool}.urdf", tool=tool, cup=cup)
         return cls(urdf, tool=tool, cup=cup, **kwargs)
 

@@ -3,12 +3,15 @@
 Conventions: metres, newtons, seconds; poses ``T_world_frame`` (4, 4); the ``tcp`` of the suction tool sits
 at the centre of the cup's lip, its z axis the approach (out of the cup, into the part), as the 2F-85's
 ``tcp`` (:mod:`slprnet.demo.robot_model`). The cup is a flexible bellows: its lip follows a surface that
-deviates from a plane by up to ``compliance_m`` and tilts by up to ``cone_deg``.
+deviates from a plane by up to ``compliance_m`` and tilts by up to ``cone_deg``; its lip meets the surface
+at most ``lip_slope_deg`` off the lip's own plane, so a surface curved tighter than about the cup's
+diameter under it leaks (the bellows' stroke lets the cup follow a bump, not fold its lip round a rod).
 
 The seal (:func:`seal_on`): rays cast along the approach through a polar grid of the cup's footprint onto
 the part's surface must all hit it (a hole, a bore or an edge under the lip is a leak); the hits on the
 lip's circle must lie within the bellows' compliance of one another and within reach of the lip; the
-plane fitted to them must face the cup within the compliance cone. One function decides it in the
+plane fitted to them must face the cup within the compliance cone; the surface between the lip and the
+ring inside it must slope at most ``lip_slope_deg`` from that plane. One function decides it in the
 planner (the model's mesh at the estimated pose) and in the simulation (the part's mesh at its true
 pose), so what is planned is what the physics does.
 
@@ -61,6 +64,9 @@ class SuctionCup:
         compliance_m: how far the lip's contact points may lie apart along the approach (the bellows'
             stroke that follows a curved or uneven surface).
         cone_deg: the largest angle between the cup's axis and the surface's normal that still seals.
+        lip_slope_deg: the steepest the surface under the lip may slope off the plane of the lip's
+            contacts (30 degrees: on a ball or a rod the lip then needs a radius of curvature of at
+            least the cup's diameter).
         reach_m: how far past the tcp the lip still reaches a surface (the bellows extending).
         vacuum_pa: pressure below ambient inside the sealed cup.
         friction: lip-to-part friction coefficient (shear held by the pressed lip).
@@ -72,6 +78,7 @@ class SuctionCup:
     radius_m: float = 0.008
     compliance_m: float = 0.003
     cone_deg: float = 25.0
+    lip_slope_deg: float = 30.0
     reach_m: float = 0.004
     vacuum_pa: float = 70_000.0
     friction: float = 0.5
@@ -175,6 +182,23 @@ def seal_on(cast: Caster, T_world_tcp: npt.ArrayLike, cup: SuctionCup, back_m: f
             False,
             f"surface too curved or uneven under the cup ({uneven * 1000:.1f} mm off the lip's plane;"
             f" the bellows follows {cup.compliance_m * 1000:.1f})",
+            tilt,
+            spread,
+            gap,
+            normal,
+        )
+    # Radial slope under the lip, against the lip's plane: the outer two rings of the footprint
+    # (footprint_rays orders them ring by ring, the lip last).
+    per_ring = int(np.count_nonzero(lip))
+    inner = slice(len(xy) - 2 * per_ring, len(xy) - per_ring)
+    off_plane = depth - A @ c
+    step = float(np.linalg.norm(xy[lip][0]) - np.linalg.norm(xy[inner][0]))
+    slope = float(np.degrees(np.arctan(np.abs(off_plane[lip] - off_plane[inner]).max() / step)))
+    if slope > cup.lip_slope_deg:
+        return Seal(
+            False,
+            f"surface too curved under the lip (it slopes {slope:.0f} deg off the lip's plane;"
+            f" the lip meets {cup.lip_slope_deg:.0f})",
             tilt,
             spread,
             gap,

@@ -44,7 +44,8 @@ class SuctionGrip:
         self.cell = cell
         self.p = cell.p
         self.cup = cup
-        robot = cell.robot
+        # The arm carrying the cup (a cell with a tool changer has one arm per tool).
+        self.robot = robot = cell.robot
         self.cup_link = link_indices(self.p, robot.body, cell.cid)[CUP_LINK]
         self.window = max(2, round(window_s / cell.time_step))
         self.held: tuple[Part, int, float] | None = None
@@ -59,7 +60,7 @@ class SuctionGrip:
         for part in self.cell.parts:
             if part.body not in self._soft:
                 self.p.setCollisionFilterPair(
-                    self.cell.robot.body, part.body, self.cup_link, -1, 0, physicsClientId=self.cell.cid
+                    self.robot.body, part.body, self.cup_link, -1, 0, physicsClientId=self.cell.cid
                 )
                 self._soft.add(part.body)
 
@@ -82,7 +83,7 @@ class SuctionGrip:
     def engage(self) -> dict[str, Any]:
         """Switch the vacuum on where the cup is: seal and hold the part under it, or say why not."""
         cell = self.cell
-        T_tcp = cell.robot.tcp_pose()
+        T_tcp = self.robot.tcp_pose()
         under = self._part_under_cup(T_tcp)
         if under is None:
             return {"sealed": False, "reason": "no part under the cup", "body": None}
@@ -100,8 +101,8 @@ class SuctionGrip:
         p, cid = self.p, cell.cid
         pos, quat = matrix_to_pose(invert_transform(T_obj) @ T_tcp)
         constraint = p.createConstraint(
-            cell.robot.body,
-            cell.robot.tcp,
+            self.robot.body,
+            self.robot.tcp,
             part.body,
             -1,
             p.JOINT_FIXED,
@@ -134,7 +135,7 @@ class SuctionGrip:
         if len(self._velocities) <= self.window:
             return
         acc = (self._velocities[-1] - self._velocities[0]) / (self.window * cell.time_step)
-        T_tcp = cell.robot.tcp_pose()
+        T_tcp = self.robot.tcp_pose()
         com = cell.pose(part)[:3, 3]
         margin = hold_margin(self.cup, mass, T_tcp, com, acc)
         self.min_margin = min(self.min_margin, margin)

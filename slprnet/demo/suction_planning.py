@@ -68,7 +68,9 @@ class SuctionPlanner(PickPlanner):
         cfg = self.config
         sites = self.sites(target.name)
         if not len(sites):
-            return None, f"no surface of a {target.name} seals a {2000 * self.cup.radius_m:.0f} mm cup", 0
+            cup_mm, off_mm = 2000 * self.cup.radius_m, 1000 * cfg.suction_site_tolerance_m
+            why = f"no surface of a {target.name} seals a {cup_mm:.0f} mm cup {off_mm:.0f} mm off its site"
+            return None, why, 0
         candidates = suction_candidates(
             sites,
             target.T_world_object,

@@ -27,7 +27,7 @@ import numpy.typing as npt
 from slprnet.demo.collision import convex_pieces
 from slprnet.demo.kinematics import Kinematics
 from slprnet.demo.robot import Robot
-from slprnet.demo.robot_model import RobotModel, matrix_to_pose, pose_to_matrix
+from slprnet.demo.robot_model import TOOL_SETS, RobotModel, matrix_to_pose, pose_to_matrix
 from slprnet.geometry.camera import CameraIntrinsics, backproject, depth_to_metres
 from slprnet.geometry.transforms import invert_transform
 from slprnet.scenes.container import BinSpec
@@ -129,8 +129,13 @@ class BinPickingCell:
         scene_config: the scene generator's configuration: bin, camera, noise, depth scale, physics.
         layout: positions of robot, pedestal and tote.
         robot_model: the robot (composed on the fly when None, with ``tool``).
-        tool: the robot's tool when the model is composed here (``suction`` or ``2f85``).
+        tool: the robot's tool when the model is composed here: one of
+            :data:`~slprnet.demo.robot_model.TOOL_SETS` (``changer``: a quick changer with a rack of
+            tools, the 16 mm suction cup mounted first).
         gui: open pybullet's GUI instead of a headless client.
+
+    With a tool changer the arm is loaded once per tool, in the physics client and a kinematics client
+    each; the arm that does not carry the mounted tool is parked out of the cell (:meth:`mount`).
     """
 
     def __init__(
@@ -166,9 +171,21 @@ class BinPickingCell:
             contactERP=phys.contact_erp,
             physicsClientId=self.cid,
         )
-        model = robot_model or RobotModel.build(tool=tool, base_position=self.layout.robot_base)
-        self.robot = Robot(model, self.cid)
-        self.kin = Kinematics(model)
+        if robot_model is not None:
+            models = {robot_model.tool: robot_model}
+        elif tool in TOOL_SETS:
+            models = {
+                t: RobotModel.build(tool=t, base_position=self.layout.robot_base) for t in TOOL_SETS[tool]
+            }
+        else:
+            raise ValueError(f"unknown tool {tool!r}; expected one of {', '.join(TOOL_SETS)}")
+        self.robots = {t: Robot(m, self.cid) for t, m in models.items()}
+        self.kins = {t: Kinematics(m) for t, m in models.items()}
+        self.tool = next(iter(models))
+        self.robot = self.robots[self.tool]
+        self.kin = self.kins[self.tool]
+        for t in list(self.robots)[1:]:
+            self._park(self.robots[t])
         self._statics()
         self.parts: list[Part] = []
         self._shapes: dict[int, tuple[int, int]] = {}
@@ -186,7 +203,8 @@ class BinPickingCell:
         )
 
     def close(self) -> None:
-        self.kin.close()
+        for kin in self.kins.values():
+            kin.close()
         with contextlib.suppress(Exception):
             self.p.disconnect(physicsClientId=self.cid)
 
@@ -195,6 +213,37 @@ class BinPickingCell:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    # -- the tool changer ----------------------------------------------------------------------------
+
+    def _park(self, robot: Robot) -> None:
+        # Far below the cell's floor: nothing there to touch (the tool waits in its rack).
+        _, quat = self.p.getBasePositionAndOrientation(robot.body, physicsClientId=self.cid)
+        self.p.resetBasePositionAndOrientation(robot.body, [0.0, 0.0, -20.0], quat, physicsClientId=self.cid)
+
+    def mount(self, tool: str, q: npt.ArrayLike | None = None) -> None:
+        """Mount ``tool`` from the changer's rack (one of :attr:`robots`), the arm at ``q`` (6,) (where
+        it is when None).
+
+        The trip to the rack is not simulated: a pick after a change books
+        :data:`~slprnet.demo.robot_model.TOOL_CHANGE_S` for it.
+        """
+        if tool not in self.robots:
+            raise ValueError(f"this cell has no {tool!r} tool; it has {', '.join(self.robots)}")
+        old = self.robot
+        if tool == self.tool:
+            if q is not None:
+                old.reset(q)
+            return
+        q = old.q() if q is None else np.asarray(q, dtype=np.float64)
+        new = self.robots[tool]
+        _, quat = self.p.getBasePositionAndOrientation(new.body, physicsClientId=self.cid)
+        self.p.resetBasePositionAndOrientation(
+            new.body, list(new.model.base_position), quat, physicsClientId=self.cid
+        )
+        new.reset(q)
+        self._park(old)
+        self.tool, self.robot, self.kin = tool, new, self.kins[tool]
 
     # -- static scene --------------------------------------------------------------------------------
 
@@ -209,7 +258,8 @@ class BinPickingCell:
         body = int(p.createMultiBody(0.0, shape, visual, c, physicsClientId=cid))
         p.changeDynamics(body, -1, lateralFriction=self.config.physics.friction, physicsClientId=cid)
         if kin:
-            self.kin.add_box(h, c)
+            for k in self.kins.values():
+                k.add_box(h, c)
         return body
 
     def _statics(self) -> None:
@@ -222,7 +272,8 @@ class BinPickingCell:
         half = [lay.pedestal_half_xy, lay.pedestal_half_xy, (bz + w) / 2]
         centre = [bx, by, (bz - w) / 2]
         self._box(half, centre, [0.3, 0.3, 0.3, 1.0], kin=False)
-        self.kin.add_box(half, centre, touching_links=sorted(self.kin.base_links))
+        for k in self.kins.values():
+            k.add_box(half, centre, touching_links=sorted(k.base_links))
         tx, ty = lay.tote_center_xy
         self.tote_bodies = [
             self._box(h, [c[0] + tx, c[1] + ty, c[2]], [0.2, 0.55, 0.3, 1.0]) for h, c in lay.tote.slabs()
@@ -371,6 +422,7 @@ class BinPickingCell:
             "bin": self.bin.to_dict(),
             "camera_height_m": self.config.camera_height_m,
             "robot_base": list(self.layout.robot_base),
+            "tools": list(self.robots),
             "pedestal_height_m": self.layout.robot_base[2],
             "tote_center_xy": list(self.layout.tote_center_xy),
             "tote": self.layout.tote.to_dict(),

@@ -157,3 +157,42 @@ def test_finger_grasps_from_the_mesh_squeeze_opposite_faces() -> None:
     ball = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
     spans = [h.width_m for h in antipodal_grasps(ball.vertices, ball.faces, 0.07)]
     assert spans and all(w == pytest.approx(0.04, abs=0.002) for w in spans)
+
+
+def test_a_tool_changer_mounts_one_arm_and_parks_the_other(catalog) -> None:
+    from slprnet.demo.episode import demo_scene_config
+    from slprnet.demo.world import BinPickingCell
+    from slprnet.scenes.scene_object import load_scene_objects
+
+    objects = load_scene_objects(["brick"], catalog)
+    with BinPickingCell(objects, demo_scene_config(objects), tool="changer") as cell:
+        assert cell.tool == "suction" and set(cell.robots) == {"suction", "suction10", "2f85"}
+        suction, fingers = cell.robots["suction"], cell.robots["2f85"]
+        q = suction.q()
+        cell.mount("2f85")
+        assert cell.tool == "2f85" and cell.robot is fingers and cell.kin is cell.kins["2f85"]
+        assert np.allclose(fingers.q(), q)
+        # The arm without its tool waits far from the cell; the mounted one stands on the pedestal.
+        assert suction.tcp_pose()[2, 3] < -10.0
+        assert np.linalg.norm(fingers.tcp_pose()[:3, 3]) < 2.0
+        with pytest.raises(ValueError, match="no 'vacuum' tool"):
+            cell.mount("vacuum")
+    with pytest.raises(ValueError, match="unknown tool"):
+        DemoConfig(tool="magnet")
+
+
+@pytest.mark.sim
+def test_the_changer_takes_the_fingers_where_no_cup_seals(tmp_path, catalog) -> None:
+    """Candlesticks lying on their side offer no sealing site that holds them: the changer mounts the
+    2F-85, books the change on the pick, and the part is delivered."""
+    report = run_episode(
+        SimulatedPoses(("candlestick",)),
+        tmp_path,
+        DemoConfig(picks=2, seed=0, n_parts=(3, 3), tool="changer", max_stuck=1, snapshots=False),
+        catalog=catalog,
+    )
+    detail = json.dumps(report["picks_detail"], indent=1)[:3000]
+    first = report["picks_detail"][0]
+    assert first["tool"] == "2f85" and first["tool_change_s"] > 0, detail
+    assert report["tool_changes"] == 1 and report["picks_per_tool"]["2f85"] == report["picks"], detail
+    assert report["successes"] >= 1, detail

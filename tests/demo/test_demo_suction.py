@@ -54,6 +54,22 @@ def test_a_too_curved_patch_does_not_seal() -> None:
     assert _seal(big, _down(0.06)).ok
 
 
+def test_a_lip_folded_round_a_rod_does_not_seal() -> None:
+    # A rod a little wider than the cup: its curve under the lip is within the bellows' stroke, but the
+    # lip would meet the surface steeper than it can fold.
+    radius = 1.55 * CUP.radius_m
+    rod = trimesh.creation.cylinder(radius=radius, height=0.1, sections=128)
+    rod.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    sag = radius - np.sqrt(radius**2 - CUP.radius_m**2)
+    assert sag < CUP.compliance_m
+    seal = _seal(rod, _down(radius))
+    assert not seal.ok and "under the lip" in seal.reason, seal.reason
+    # A rod of twice the cup's diameter in radius seals.
+    wide = trimesh.creation.cylinder(radius=4 * CUP.radius_m, height=0.1, sections=128)
+    wide.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    assert _seal(wide, _down(4 * CUP.radius_m)).ok
+
+
 def test_an_edge_or_a_tilt_breaks_the_seal() -> None:
     box = trimesh.creation.box([0.06, 0.04, 0.025])
     edge = _seal(box, _down(0.0125, x=0.026))  # the lip hangs over the face's end
@@ -123,6 +139,23 @@ def test_sites_that_tolerate_a_pose_error_keep_the_lip_off_the_edges() -> None:
     assert np.all(np.abs(on_top[:, 1]) <= 0.02 - 0.011 + 1e-6)
 
 
+def test_the_gear_has_no_site_that_tolerates_the_planners_pose_error() -> None:
+    """The 16 mm lip fits the gear's face between its bore and its teeth only where it is exactly: with
+    the planner's tolerance for a pose's error no site is left (gears go to the fingers), with none
+    there are some."""
+    from slprnet.demo.pick_types import PickerConfig
+    from slprnet.objects.catalog import load_catalog
+
+    spec = load_catalog(include_user=False).get("gear")
+    mesh = spec.load_mesh()
+    tolerance = PickerConfig().suction_site_tolerance_m
+    assert len(suction_sites(mesh.vertices, mesh.faces, spec.symmetry, CUP, n_samples=600)) > 0
+    tolerant = suction_sites(
+        mesh.vertices, mesh.faces, spec.symmetry, CUP, n_samples=600, tolerance_m=tolerance
+    )
+    assert len(tolerant) == 0
+
+
 def test_user_meshes_get_sites_and_a_ball_gets_none() -> None:
     plate = trimesh.creation.box([0.05, 0.05, 0.004])
     from slprnet.geometry.symmetry import parse_symmetry
@@ -134,7 +167,7 @@ def test_user_meshes_get_sites_and_a_ball_gets_none() -> None:
 
 
 @pytest.mark.sim
-def test_suction_clears_bricks_and_gears_into_the_tote(tmp_path) -> None:
+def test_suction_clears_bricks_and_bunnies_into_the_tote(tmp_path) -> None:
     pytest.importorskip("pybullet")
     pytest.importorskip("ompl")
     pytest.importorskip("airo_models")
@@ -143,7 +176,7 @@ def test_suction_clears_bricks_and_gears_into_the_tote(tmp_path) -> None:
     from slprnet.objects.catalog import load_catalog
 
     report = run_episode(
-        SimulatedPoses(("brick", "gear")),
+        SimulatedPoses(("brick", "bunny")),
         tmp_path,
         DemoConfig(picks=4, seed=2, n_parts=(4, 4), tool="suction", snapshots=False),
         catalog=load_catalog(include_user=False),
@@ -161,8 +194,8 @@ def test_suction_clears_bricks_and_gears_into_the_tote(tmp_path) -> None:
 
 @pytest.mark.sim
 def test_recovery_runs_when_no_grasp_is_feasible(tmp_path) -> None:
-    """Candlesticks are too heavy for the 16 mm cup off their axis: nothing is feasible, so the episode
-    captures again, stirs the pile, and gives up saying why for every part left."""
+    """The 16 mm cup has no site on a gear that tolerates the planner's pose error: nothing is feasible,
+    so the episode captures again, stirs the pile, and gives up saying why for every part left."""
     pytest.importorskip("pybullet")
     pytest.importorskip("ompl")
     pytest.importorskip("airo_models")
@@ -171,7 +204,7 @@ def test_recovery_runs_when_no_grasp_is_feasible(tmp_path) -> None:
     from slprnet.objects.catalog import load_catalog
 
     report = run_episode(
-        SimulatedPoses(("candlestick",)),
+        SimulatedPoses(("gear",)),
         tmp_path,
         DemoConfig(picks=3, seed=0, n_parts=(3, 3), tool="suction", max_stuck=1, snapshots=False),
         catalog=load_catalog(include_user=False),
@@ -183,4 +216,4 @@ def test_recovery_runs_when_no_grasp_is_feasible(tmp_path) -> None:
     left = report["parts_left"]
     assert len(left) == report["parts_left_in_bin"] > 0
     assert all(part["reason"] for part in left)
-    assert any("hold" in part["reason"] or "grasp" in part["reason"] for part in left), left
+    assert all("seals a 16 mm cup" in part["reason"] for part in left), left
