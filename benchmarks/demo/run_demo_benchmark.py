@@ -1,11 +1,12 @@
 """Bin clearing by the UR5 demo over seeded episodes, per tool: ``benchmarks/demo/run_demo_benchmark.py``.
 
 Runs demo episodes (``slprnet.demo.episode.run_episode``) on seeds 0, 1, 2, ... for each tool of
-``--tools`` (suction, the 2F-85 and both on a tool changer, in one run by default) until at least
-``--min-picks`` picks were attempted on at least ``--min-seeds`` seeds, then reports per tool the
-clearance (parts delivered over parts at the start), the success per attempt, why every part left was
-not taken, the time per pick split into perception, planning and motion, the tool changes, the pose
-errors and every failed pick with what the simulation saw (the tool on the part? lifted? the seal lost?).
+``--tools`` (the 16 mm suction cup, the 2F-85 and the tool changer with both cups and the fingers, in
+one run by default) until at least ``--min-picks`` picks were attempted on at least ``--min-seeds``
+seeds, then reports per tool the clearance (parts delivered over parts at the start), the success per
+attempt, why every part left was not taken, the time per pick split into perception, planning and
+motion, the tool changes, the pose errors and every failed pick with what the simulation saw (the tool
+on the part? lifted? the seal lost?).
 ``--also-simulated-poses`` runs the same seeds with the simulation's poses after the service's: the robot
 stack's own ceiling, in the same run.
 
@@ -62,7 +63,7 @@ def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
                 )
     errors = [d["pose_error"] for r in reports for d in r["picks_detail"] if d["pose_error"]]
     at_start = sum(r["parts_in_bin_at_start"] for r in reports)
-    delivered = sum(r["parts_in_tote"] for r in reports)
+    delivered = sum(r["parts_delivered"] for r in reports)
     left: dict[str, int] = {}
     for r in reports:
         for part in r.get("parts_left", []):
@@ -78,6 +79,7 @@ def summarize(reports: list[dict[str, Any]], mode: str) -> dict[str, Any]:
         "seeds": [r["seed"] for r in reports],
         "parts_at_start": at_start,
         "delivered": delivered,
+        "in_tote_unpicked": sum(r["parts_in_tote_unpicked"] for r in reports),
         "clearance": round(delivered / at_start, 4) if at_start else 0.0,
         "picks": picks,
         "successes": successes,
@@ -134,6 +136,8 @@ def markdown(summaries: list[dict[str, Any]]) -> str:
     for s in summaries:
         lines += ["", f"## {s['tool']}, {s['mode']}", "", "Parts left, by reason:", ""]
         lines += [f"- {n} x {reason}" for reason, n in s["parts_left_by_reason"].items()] or ["- none"]
+        if s["in_tote_unpicked"]:
+            lines += ["", f"Parts in the tote without a pick (not counted): {s['in_tote_unpicked']}"]
         lines += ["", "| seed | pick | class | tool on part | lifted | grip | pose error (mm / deg) |"]
         lines += ["|---|---|---|---|---|---|---|"]
         for f in s["failures"]:
@@ -220,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             report = run_episode(poses, folder / f"seed_{seed:02d}", config, picker_config=picker)
             reports.append(report)
             print(
-                f"{tool} {label} seed {seed}: {report['parts_in_tote']}/{report['parts_in_bin_at_start']}"
+                f"{tool} {label} seed {seed}: {report['parts_delivered']}/{report['parts_in_bin_at_start']}"
                 f" delivered, {report['successes']}/{report['picks']} picks ok,"
                 f" {time.perf_counter() - start:.0f} s; stopped: {report['stop_reason'][:100]}",
                 flush=True,

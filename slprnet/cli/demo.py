@@ -169,7 +169,7 @@ def _demo(args: argparse.Namespace) -> int:
         print()
     else:
         print(
-            f"{report['parts_in_tote']}/{report['parts_in_bin_at_start']} parts delivered"
+            f"{report['parts_delivered']}/{report['parts_in_bin_at_start']} parts delivered"
             f" ({100 * report['clearance']:.0f} % cleared) with the {report['tool']} tool;"
             f" {report['successes']}/{report['picks']} picks succeeded"
             f" ({100 * report['success_rate']:.0f} %); stopped: {report['stop_reason']}"

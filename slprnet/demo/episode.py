@@ -91,7 +91,7 @@ class DemoConfig:
     n_parts: tuple[int, int] = (8, 10)
     min_score: float = 0.6
     max_stuck: int = 2
-    tool: str = "suction"
+    tool: str = "changer"
     snapshots: bool = True
     gui: bool = False
 
@@ -257,7 +257,10 @@ def run_episode(
         successes = sum(1 for d in details if d["success"])
         errors_ok = [d["pose_error"] for d in details if d["pose_error"] is not None]
         left_parts = cell.parts_in_bin()
-        in_tote = len(cell.parts_in_tote())
+        in_tote = {part.body for part in cell.parts_in_tote()}
+        # Only what a pick put in the tote counts: a part a stir flings or a tool drags there by
+        # accident is reported, not credited.
+        picked = {part["body"] for d in details for part in d["delivered"]} & in_tote
         report: dict[str, Any] = {
             "mode": getattr(poses, "mode", "custom"),
             "tool": config.tool,
@@ -266,7 +269,7 @@ def run_episode(
             "picks": len(details),
             "successes": successes,
             "success_rate": round(successes / len(details), 4) if details else 0.0,
-            "clearance": round(in_tote / n_parts_in_bin, 4) if n_parts_in_bin else 0.0,
+            "clearance": round(len(picked) / n_parts_in_bin, 4) if n_parts_in_bin else 0.0,
             "picks_detail": details,
             "stop_reason": stop_reason,
             "seed": config.seed,
@@ -274,7 +277,9 @@ def run_episode(
             "parts_dropped": n_parts,
             "parts_in_bin_at_start": n_parts_in_bin,
             "parts_left_in_bin": len(left_parts),
-            "parts_in_tote": in_tote,
+            "parts_delivered": len(picked),
+            "parts_in_tote": len(in_tote),
+            "parts_in_tote_unpicked": len(in_tote - picked),
             "parts_left": parts_left(left_parts, *last, specs, config.min_score, stop_reason),
             "captures": attempts,
             "recoveries": {

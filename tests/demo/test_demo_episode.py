@@ -51,7 +51,7 @@ def test_short_episode_with_the_trained_model(tmp_path: Path) -> None:
     finally:
         server.stop()
     assert report["mode"] == MODE_SERVICE
-    assert report["parts_in_tote"] >= report["successes"]
+    assert report["parts_delivered"] >= report["successes"]
     detail = report["picks_detail"]
     assert all(d["perception_latency_ms"] > 0 and d["server_time_ms"] > 0 for d in detail)
     # After a pick, the parts that did not move are tracked rather than searched again.

@@ -49,7 +49,7 @@ def test_robot_stack_picks_parts_into_the_tote(episode) -> None:
     assert 1 <= report["picks"] <= 2
     assert report["successes"] >= 1, json.dumps(report["picks_detail"], indent=1)[:3000]
     delivered = [d for entry in report["picks_detail"] for d in entry["delivered"]]
-    assert report["parts_in_tote"] == len(delivered) >= report["successes"]
+    assert report["parts_delivered"] == len(delivered) >= report["successes"]
     assert report["parts_left_in_bin"] == report["parts_in_bin_at_start"] - len(delivered)
     for entry in report["picks_detail"]:
         # Poses taken from the simulation: the matched part is the target itself, error ~0.

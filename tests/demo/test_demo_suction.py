@@ -188,7 +188,8 @@ def test_suction_clears_bricks_and_bunnies_into_the_tote(tmp_path) -> None:
         if entry["success"]:
             assert entry["grip"]["sealed"] and entry["gripped_target"], detail
             assert entry["grip"]["seal_lost"] is None and entry["grip"]["min_hold_margin"] > 0
-    assert report["clearance"] == pytest.approx(report["parts_in_tote"] / report["parts_in_bin_at_start"])
+    assert report["clearance"] == pytest.approx(report["parts_delivered"] / report["parts_in_bin_at_start"])
+    assert report["parts_in_tote"] == report["parts_delivered"] + report["parts_in_tote_unpicked"]
     assert set(report["time_per_pick_s"]) == {"perception", "planning", "motion_simulated", "motion_wall"}
 
 
