@@ -1,6 +1,7 @@
 """Which suction cup takes which part: ``benchmarks/demo/cup_sizes.py``.
 
-For each cup of ``--cups`` (lip radius / bellows stroke, millimetres) and each shipped class, the share of
+For each cup of ``--cups`` (lip radius / bellows stroke, millimetres; default the demo's cups,
+:data:`slprnet.demo.robot_model.CUPS`) and each shipped class, the share of
 the class's resting poses in a dataset's bins (instances occluded at most ``--max-occlusion``) in which
 the part offers at least one sealing site that faces up and holds it through a transfer
 (:func:`slprnet.demo.suction_grasps.suction_candidates` with the demo planner's defaults). This is the
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=Path("data/test_mixed"), help="a dataset's folder")
     parser.add_argument(
-        "--cups", type=_cups, default=_cups("8/3,7/4,6/4,5/4"), help="RADIUS/STROKE mm, comma-separated"
+        "--cups", type=_cups, default=None, help="RADIUS/STROKE mm, comma-separated (default: the demo's)"
     )
     parser.add_argument("--max-occlusion", type=float, default=0.3)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/demo_cups"))
@@ -62,12 +63,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--data: no manifest.json in {args.data}")
 
     from slprnet.demo.pick_types import PickerConfig
+    from slprnet.demo.robot_model import CUPS
     from slprnet.demo.suction import SuctionCup
     from slprnet.demo.suction_grasps import suction_candidates, suction_sites
     from slprnet.objects.catalog import load_catalog
     from slprnet.scenes.physics import PhysicsConfig
     from slprnet.scenes.scene_object import SceneObject
 
+    if args.cups is None:
+        args.cups = [(cup.radius_m, cup.compliance_m) for cup in CUPS.values()]
     catalog, planner = load_catalog(include_user=False), PickerConfig()
     density = PhysicsConfig().density_kg_m3
     poses = resting_poses(args.data, args.max_occlusion)

@@ -46,7 +46,7 @@ from slprnet.demo.episode_report import (
     write_json,
 )
 from slprnet.demo.perception import Perception
-from slprnet.demo.pick_types import PickerConfig
+from slprnet.demo.pick_types import ObservedPart, PickerConfig, PickPlan
 from slprnet.demo.picking import Picker
 from slprnet.demo.robot_model import TOOL_CHANGE_S, TOOL_SETS
 from slprnet.demo.world import BinPickingCell, Capture
@@ -310,9 +310,9 @@ def run_episode(
 def _plan_with_tools(
     cell: BinPickingCell,
     pickers: dict[str, Picker],
-    candidates: Sequence[Any],
+    candidates: Sequence[ObservedPart],
     cloud: FloatArray,
-) -> tuple[Any, list[dict[str, Any]], bool]:
+) -> tuple[PickPlan | None, list[dict[str, Any]], bool]:
     """A pick with the first tool of the cell's rack that has one (a tool taken from the rack starts at
     its home): ``(plan or None, the targets' log, whether the mounted tool changed)``.
 

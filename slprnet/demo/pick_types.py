@@ -62,7 +62,8 @@ class PickerConfig:
         suction_site_tolerance_m: a suction site must seal with the lip this far off it in any direction
             (the estimated pose's error: a site that seals only where it is exactly fails on a real pose).
             2 mm is of the order of the service's translation error on the small parts; the gear's face
-            between its bore and its teeth has no such site for the 16 mm cup, so gears go to the fingers.
+            between its bore and its teeth has no such site for the 16 mm cup, so gears go to the 10 mm cup
+            or the fingers.
     """
 
     approach_m: float = 0.08

@@ -216,10 +216,13 @@ class BinPickingCell:
 
     # -- the tool changer ----------------------------------------------------------------------------
 
+    def _place(self, robot: Robot, base_xyz: Sequence[float]) -> None:
+        _, quat = self.p.getBasePositionAndOrientation(robot.body, physicsClientId=self.cid)
+        self.p.resetBasePositionAndOrientation(robot.body, list(base_xyz), quat, physicsClientId=self.cid)
+
     def _park(self, robot: Robot) -> None:
         # Far below the cell's floor: nothing there to touch (the tool waits in its rack).
-        _, quat = self.p.getBasePositionAndOrientation(robot.body, physicsClientId=self.cid)
-        self.p.resetBasePositionAndOrientation(robot.body, [0.0, 0.0, -20.0], quat, physicsClientId=self.cid)
+        self._place(robot, (0.0, 0.0, -20.0))
 
     def mount(self, tool: str, q: npt.ArrayLike | None = None) -> None:
         """Mount ``tool`` from the changer's rack (one of :attr:`robots`), the arm at ``q`` (6,) (where
@@ -237,10 +240,7 @@ class BinPickingCell:
             return
         q = old.q() if q is None else np.asarray(q, dtype=np.float64)
         new = self.robots[tool]
-        _, quat = self.p.getBasePositionAndOrientation(new.body, physicsClientId=self.cid)
-        self.p.resetBasePositionAndOrientation(
-            new.body, list(new.model.base_position), quat, physicsClientId=self.cid
-        )
+        self._place(new, new.model.base_position)
         new.reset(q)
         self._park(old)
         self.tool, self.robot, self.kin = tool, new, self.kins[tool]

@@ -141,7 +141,7 @@ def test_sites_that_tolerate_a_pose_error_keep_the_lip_off_the_edges() -> None:
 
 def test_the_gear_has_no_site_that_tolerates_the_planners_pose_error() -> None:
     """The 16 mm lip fits the gear's face between its bore and its teeth only where it is exactly: with
-    the planner's tolerance for a pose's error no site is left (gears go to the fingers), with none
+    the planner's tolerance for a pose's error no site is left (gears go to another tool), with none
     there are some."""
     from slprnet.demo.pick_types import PickerConfig
     from slprnet.objects.catalog import load_catalog
