@@ -10,9 +10,11 @@
 #   STEPS="data celldata balls segment crops rotation export calibrate eval" KEEP_FIRST=1 VERSION=0.9.0 \
 #     bash benchmarks/model/ship_model.sh
 #
-# The steps (the default: "data balls segment crops rotation export eval"):
+# The steps (the default: "data stagedata balls segment crops rotation export eval"):
 #
 #   data            the hard-preset bins (train 300 mixed + 300 single, val 30 mixed, test 50 single + 30 mixed)
+#   stagedata       more training bins for the later stages (500 mixed + 500 single of 20-45 parts) and
+#                   sparse bins of 1-10 parts in the same bin (train 300, val 30, test 30)
 #   balls           the segment stage's balls of the training and validation bins ($BALL_TRAIN, $BALL_VAL):
 #                   around the first stage's detections and the true centres (slprnet segment balls), cut
 #                   with the segment config's margin
@@ -34,7 +36,7 @@
 #   celldata        cell-preset bins (train 150 mixed + 150 single, val 30 mixed, test 30 mixed)
 #   finetune        the shipped first stage fine-tuned on the clean and cell training bins together
 #                   (configs/cell-finetune.json; FIRST becomes its last checkpoint)
-#   calibrate       the score calibration on the clean and cell validation bins (slprnet calibrate)
+#   calibrate       the score calibration on the clean, cell and sparse validation bins (slprnet calibrate)
 #   STEPS="data celldata finetune export calibrate eval" bash benchmarks/model/ship_model.sh
 # Without a rotation-stage checkpoint ($STAGE_RUN) the stage already beside the model is kept: export and
 # eval then only measure it anew for the card (slprnet rotation card).
@@ -60,7 +62,7 @@ JOIN_CONFIG=${JOIN_CONFIG:-configs/shipped-v5-join.json}
 RUN=${RUN:-runs/shipped-v5}
 CONFIG=${CONFIG:-configs/shipped-v5.json}
 VERSION=${VERSION:-0.7.0}
-STEPS=${STEPS:-"data balls segment crops rotation export eval"}
+STEPS=${STEPS:-"data stagedata balls segment crops rotation export eval"}
 ART=model_export/artifacts
 # The first stage's weights: the shipped ones unless the recipe trains them (FIRST=$RUN/checkpoints/last.pt).
 FIRST=${FIRST:-$ART/slprnet.pt}
@@ -71,8 +73,8 @@ TRAIN_DATA=${TRAIN_DATA:-data/train}
 CELL_CONFIG=${CELL_CONFIG:-configs/cell-finetune.json}
 STAGE_CONFIG=${STAGE_CONFIG:-configs/rotation-stage.json}
 CROPS=${CROPS:-runs/rotation}
-# The rotation stage's training bins (v0.9.0's: the clean ones; the cell bins can be added).
-CROP_TRAIN=${CROP_TRAIN:-"data/train_mixed data/train_single"}
+# The rotation stage's training bins (the clean ones and the sparse ones; the cell bins can be added).
+CROP_TRAIN=${CROP_TRAIN:-"data/train_mixed data/train_single data/stage_train_mixed data/stage_train_single data/sparse_train_mixed"}
 SEGMENT_RUN=${SEGMENT_RUN:-runs/segment/stage}
 SEGMENT_CONFIG=${SEGMENT_CONFIG:-configs/segment-stage.json}
 BALLS=${BALLS:-runs/segment}
@@ -110,6 +112,18 @@ if has data; then
   gen --out data/val_mixed --scenes 30 --mode mixed --split val
   gen --out data/test_single --scenes 50 --mode single --split test
   gen --out data/test_mixed --scenes 30 --mode mixed --split test
+fi
+
+if has stagedata; then
+  # More bins for the later stages than the first stage trains on (the rotation stage's crops are cheap to
+  # cut and it overfits 600 bins' crops), and sparse bins of 1-10 parts like the end of a bin's emptying.
+  gen() { "$SLPRNET" data generate --objects "$OBJECTS" --preset hard --workers 2 --no-progress "$@"; }
+  gen --out data/stage_train_mixed --scenes 500 --mode mixed --split train --seed 2
+  gen --out data/stage_train_single --scenes 500 --mode single --split train --seed 2
+  sparse=(--mode mixed --seed 3 --min-objects 1 --max-objects 10 --bin 0.25,0.25,0.3)
+  gen --out data/sparse_train_mixed --scenes 300 --split train "${sparse[@]}"
+  gen --out data/sparse_val_mixed --scenes 30 --split val "${sparse[@]}"
+  gen --out data/sparse_test_mixed --scenes 30 --split test "${sparse[@]}"
 fi
 
 if has celldata; then
@@ -245,7 +259,8 @@ fi
 
 if has calibrate; then
   "$SLPRNET" calibrate --model "$ART/slprnet.onnx" --data data/val_mixed --data data/cell_val_mixed \
-    --out "$ART/slprnet_calibration.json" --overwrite --threads 2 --json > "$REPORTS/calibration.json"
+    --data data/sparse_val_mixed --out "$ART/slprnet_calibration.json" --card "$ART/slprnet.card.json" \
+    --overwrite --threads 2 --json > "$REPORTS/calibration.json"
 fi
 
 if has eval; then
@@ -255,7 +270,7 @@ if has eval; then
       --check-balls "$BALLS/balls_val.npz" --version "$VERSION" --overwrite > /dev/null
   fi
   # Every bin of each split (50 single-class, 30 mixed) unless LIMIT says fewer.
-  for split in test_single test_mixed cell_test_mixed; do
+  for split in test_single test_mixed cell_test_mixed sparse_test_mixed; do
     "$SLPRNET" eval --model "$ART/slprnet.onnx" --data "data/$split" --out "$REPORTS/slprnet_$split" \
       --threads 2 --limit "${LIMIT:-50}"
   done
@@ -277,7 +292,7 @@ if has eval; then
       --eval-report "$REPORTS/slprnet_test_single/report.json" "${summary[@]}" --weights-out "$ART/slprnet.pt"
   fi
   evals=(--eval-report "$REPORTS/slprnet_test_single/report.json" --eval-report "$REPORTS/slprnet_test_mixed/report.json"
-    --eval-report "$REPORTS/slprnet_cell_test_mixed/report.json")
+    --eval-report "$REPORTS/slprnet_cell_test_mixed/report.json" --eval-report "$REPORTS/slprnet_sparse_test_mixed/report.json")
   if [[ -f "$STAGE_RUN/checkpoints/last.pt" ]]; then
     "$SLPRNET" rotation export --checkpoint "$STAGE_RUN/checkpoints/last.pt" --model "$ART/slprnet.onnx" \
       --check-crops "$CROPS/crops_val.npz" --version "$VERSION" --overwrite \

@@ -149,6 +149,7 @@ class SlprnetDetector:
             "passes": self.estimator.config.passes,
             "rotation_stage": self.estimator.rotation_stage is not None,
             "hypotheses": self.estimator.config.hypotheses,
+            "hypothesis_min_ratio": self.estimator.config.hypothesis_min_ratio,
             "fallback_score": self.estimator.config.fallback_score,
             "fallback_visibility_ratio": self.estimator.config.fallback_visibility_ratio,
             "known_classes": self.known_classes,

@@ -254,6 +254,10 @@ class PostprocessConfig:
         hypotheses: with a rotation stage (:mod:`~slprnet.pipeline.rotation_stage`), the rotation modes
             per instance and class that the pose search starts from (the network's own rotation is one more).
         hypothesis_separation_deg: the least angle (symmetry-aware) between two of those modes.
+        hypothesis_min_ratio: a mode less probable than this fraction of the most probable one is not
+            searched (:func:`~slprnet.pipeline.rotation_stage.rotation_modes`): each mode is one more
+            start of the part's search, and a view the stage is sure of needs few; 0 searches all
+            ``hypotheses``.
         fallback_score: with a rotation stage, a part whose best pose from the hypotheses scores below
             this is searched again from ``icp.search_starts`` uniform starts, and keeps the better fit; 0
             never falls back (nor does ``icp.search_starts = 0``).
@@ -302,6 +306,7 @@ class PostprocessConfig:
     track_visibility_rise: float = 0.15
     hypotheses: int = 8
     hypothesis_separation_deg: float = 20.0
+    hypothesis_min_ratio: float = 0.0
     fallback_score: float = 0.5
     fallback_visibility_ratio: float = 0.8
     grow_segments: bool = False
@@ -316,6 +321,8 @@ class PostprocessConfig:
             raise ValueError(
                 f"hypothesis_separation_deg must lie in [0, 180), got {self.hypothesis_separation_deg}"
             )
+        if not 0.0 <= self.hypothesis_min_ratio <= 1.0:
+            raise ValueError(f"hypothesis_min_ratio must lie in [0, 1], got {self.hypothesis_min_ratio}")
         if not 0.0 <= self.fallback_score <= 1.0:
             raise ValueError(f"fallback_score must lie in [0, 1], got {self.fallback_score}")
         if self.segment_passes < 1:

@@ -266,7 +266,8 @@ def search_instance(
     if judged is None:
         return None
     crop, rays, tolerance = judged
-    target = scene_target(crop, diameter_m, config.search_voxel_factor, config)
+    # Point-to-point ICP only (search_pose): the target needs no normals.
+    target = scene_target(crop, diameter_m, config.search_voxel_factor, config, normals=False)
     step = max(len(surface.points) // config.search_samples, 1)
     others = start_rotations(symmetry, config.search_starts) if rotations is None else rotations
     starts = np.concatenate([np.asarray(R, dtype=np.float64)[None], np.asarray(others, dtype=np.float64)])

@@ -86,13 +86,16 @@ def point_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.ge
 
 
 def scene_target(
-    crop: np.ndarray, diameter_m: float, voxel_factor: float, config: IcpConfig
+    crop: np.ndarray, diameter_m: float, voxel_factor: float, config: IcpConfig, normals: bool = True
 ) -> o3d.geometry.PointCloud:
     """Scene points ``crop`` (P, 3) as an ICP target: thinned to a voxel of ``voxel_factor`` diameters (0
-    keeps every point), with normals oriented towards the camera."""
+    keeps every point), with normals oriented towards the camera unless ``normals`` is False (the
+    point-to-point ICP of the pose search needs none, and estimating them costs as much as a few ICPs)."""
     target = point_cloud(crop)
     if voxel_factor > 0:
         target = target.voxel_down_sample(voxel_factor * diameter_m)
+    if not normals:
+        return target
     target.estimate_normals(
         o3d.geometry.KDTreeSearchParamHybrid(
             radius=config.normal_radius_factor * diameter_m, max_nn=config.normal_max_nn

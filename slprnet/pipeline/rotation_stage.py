@@ -207,12 +207,19 @@ def crop_input(
 
 
 def rotation_modes(
-    probabilities: np.ndarray, grid: np.ndarray, symmetry: Symmetry, count: int, separation_rad: float
+    probabilities: np.ndarray,
+    grid: np.ndarray,
+    symmetry: Symmetry,
+    count: int,
+    separation_rad: float,
+    min_ratio: float = 0.0,
 ) -> np.ndarray:
     """Indices of up to ``count`` modes of a distribution over the grid, most probable first.
 
     A mode is the most probable grid rotation farther than ``separation_rad`` (under ``symmetry``) from
-    every mode before it; so two hypotheses never start ICP in the same basin.
+    every mode before it; so two hypotheses never start ICP in the same basin. A mode whose probability is
+    below ``min_ratio`` times the first's is not taken (nor any after it): a view the stage is sure of needs
+    one ICP search, not ``count``.
 
     Args:
         probabilities: ``(G,)``.
@@ -220,6 +227,7 @@ def rotation_modes(
         symmetry: the class's symmetry.
         count: the most modes, ``>= 1``.
         separation_rad: the least angle between two modes.
+        min_ratio: in ``[0, 1]``; 0 takes ``count`` modes wherever there are that many.
 
     Returns:
         ``(H,)`` int64 grid indices, ``1 <= H <= count``.
@@ -229,12 +237,16 @@ def rotation_modes(
         raise ValueError(f"probabilities must be (G,) and grid (G, 3, 3), got {probs.shape} and {grid.shape}")
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
+    if not 0.0 <= min_ratio <= 1.0:
+        raise ValueError(f"min_ratio must lie in [0, 1], got {min_ratio}")
     # Modes are looked for among the most probable rotations only: the rest carry no mass worth an ICP.
     candidates = np.argsort(-probs, kind="stable")[: min(len(probs), _MODE_CANDIDATES)]
     alive = np.ones(len(candidates), dtype=bool)
     modes: list[int] = []
     while len(modes) < count and alive.any():
         best = int(candidates[np.flatnonzero(alive)[0]])
+        if modes and probs[best] < min_ratio * probs[modes[0]]:
+            break
         modes.append(best)
         alive &= symmetric_angles(grid[candidates], grid[best], symmetry) > separation_rad
     return np.asarray(modes, dtype=np.int64)
@@ -343,12 +355,13 @@ class RotationStage:
         symmetries: Sequence[Symmetry],
         count: int,
         separation_rad: float,
+        min_ratio: float = 0.0,
     ) -> list[Hypotheses]:
         """Per segment, up to ``count`` rotation modes (:func:`rotation_modes`)."""
         probs = self.probabilities(segments, class_indices, diameters)
         out = []
         for row, symmetry in zip(probs, symmetries, strict=True):
-            idx = rotation_modes(row, self.grid, symmetry, count, separation_rad)
+            idx = rotation_modes(row, self.grid, symmetry, count, separation_rad, min_ratio)
             out.append(Hypotheses(self.grid[idx].copy(), row[idx]))
         return out
 

@@ -107,6 +107,7 @@ class PoseSearch:
             symmetries,
             self.config.hypotheses,
             np.radians(self.config.hypothesis_separation_deg),
+            self.config.hypothesis_min_ratio,
         )
         for (i, index), hyp in zip(rows, found, strict=True):
             per_class = out[i]

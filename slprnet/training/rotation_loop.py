@@ -47,6 +47,9 @@ class RotationTrainConfig:
     steps: int = 20000
     warmup_steps: int = 200
     jitter: float = 0.01  # of the diameter
+    # Crops are drawn with weight (their class's crop count) ** -class_balance: 0 draws every crop alike,
+    # 1 every class alike. A class whose predicted segments are often impure (the bracket) has fewer crops.
+    class_balance: float = 0.0
     local: tuple[int, ...] = (64, 128)
     shape: tuple[int, ...] = (128, 256)
     hidden: tuple[int, ...] = (512, 512)
@@ -54,9 +57,23 @@ class RotationTrainConfig:
     eval_every: int = 1000
     checkpoint_every: int = 250
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.class_balance <= 1.0:
+            raise ValueError(f"class_balance must lie in [0, 1], got {self.class_balance}")
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RotationTrainConfig:
         return config_from_dict(cls, data, "rotation-stage")
+
+
+def crop_weights(class_index: np.ndarray, class_balance: float) -> np.ndarray:
+    """``(M,)`` drawing probabilities of crops of classes ``class_index (M,)``: each crop weighs its
+    class's count to the power ``-class_balance``, normalised."""
+    if class_index.ndim != 1 or len(class_index) == 0:
+        raise ValueError(f"class_index must be a non-empty (M,) array, got shape {class_index.shape}")
+    _, inverse, counts = np.unique(class_index, return_inverse=True, return_counts=True)
+    weights = counts[inverse].astype(np.float64) ** -class_balance
+    return weights / weights.sum()
 
 
 def build_network(config: RotationTrainConfig, num_classes: int) -> CropRotationNet:
@@ -221,8 +238,13 @@ def train_rotation_stage(
     grid = torch.tensor(rotation_grid(config.grid_size), dtype=torch.float32, device=device)
     sigma = math.radians(config.sigma_deg)
 
+    weights = crop_weights(train.arrays["class_index"], config.class_balance)
+
     def loss_of_batch(rng: np.random.Generator) -> torch.Tensor:
-        idx = rng.integers(0, len(train), config.batch_size)
+        if config.class_balance == 0:
+            idx = rng.integers(0, len(train), config.batch_size)  # the draws of runs before the option
+        else:
+            idx = rng.choice(len(train), config.batch_size, p=weights)
         batch = {
             k: v.to(device)
             for k, v in make_batch(train, idx, config.crop_points, rng, True, config.jitter).items()

@@ -210,6 +210,7 @@ def test_eval_of_the_exported_model_records_the_pose_settings(
         "passes": 1,
         "rotation_stage": False,  # the exported test model has no second stage beside it
         "hypotheses": 8,
+        "hypothesis_min_ratio": 0.0,
         "fallback_score": 0.5,
         "fallback_visibility_ratio": 0.8,
         "known_classes": False,

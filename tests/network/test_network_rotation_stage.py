@@ -20,7 +20,13 @@ from slprnet.pipeline.types import EstimateOptions
 from slprnet.scenes.container import dataset_bin_roi
 from slprnet.scenes.shard import load_dataset
 from slprnet.training.rotation_crops import CropSet
-from slprnet.training.rotation_loop import grid_angles, soft_targets, symmetry_table
+from slprnet.training.rotation_loop import (
+    RotationTrainConfig,
+    crop_weights,
+    grid_angles,
+    soft_targets,
+    symmetry_table,
+)
 
 SHIPPED = Path(__file__).resolve().parents[2] / "model_export" / "artifacts" / "slprnet.onnx"
 TINY = {"steps": 12, "batch_size": 16, "grid_size": 256, "crop_points": 32, "eval_every": 12}
@@ -123,3 +129,16 @@ def test_train_resume_export_and_serve(crops: Path, bins: Path, tmp_path: Path) 
     detected = estimator.estimate(points, EstimateOptions(icp=False, roi=roi)).instances
     hyps = estimator.search.hypotheses(detected, None)
     assert any(h is not None and len(next(iter(h.values()))) >= 1 for h in hyps)
+
+
+def test_balanced_crop_weights_give_every_class_the_same_share() -> None:
+    classes = np.array([1] * 30 + [2] * 10 + [5] * 60)
+    balanced = crop_weights(classes, 1.0)
+    shares = [balanced[classes == c].sum() for c in (1, 2, 5)]
+    np.testing.assert_allclose(shares, [1 / 3] * 3)
+    uniform = crop_weights(classes, 0.0)
+    np.testing.assert_allclose(uniform, 1 / len(classes))
+    with pytest.raises(ValueError, match=r"\(2, 50\)"):
+        crop_weights(classes.reshape(2, 50), 1.0)
+    with pytest.raises(ValueError, match="class_balance"):
+        RotationTrainConfig(class_balance=2.0)

@@ -15,7 +15,7 @@ from slprnet.geometry.rotations import axis_angle_to_matrix, geodesic_angle
 from slprnet.geometry.symmetry import Symmetry, rotation_error_deg
 from slprnet.pipeline.config import IcpConfig
 from slprnet.pipeline.model_surface import SurfaceCache, camera_facing
-from slprnet.pipeline.refine import SceneCloud, point_cloud, refine_pose
+from slprnet.pipeline.refine import SceneCloud, point_cloud, refine_pose, scene_target
 
 
 def perturb(R, t, deg, metres, seed):
@@ -148,3 +148,13 @@ def test_point_cloud_carries_normals_of_the_points_shape() -> None:
     assert not point_cloud(points).has_normals()
     with pytest.raises(ValueError, match=r"normals must have the shape of points \(5, 3\), got \(4, 3\)"):
         point_cloud(points, normals[:4])
+
+
+def test_the_search_target_is_thinned_alike_with_or_without_normals(view) -> None:
+    *_, frame = view
+    config = IcpConfig()
+    with_normals = scene_target(frame.points, 0.1, 0.1, config)
+    bare = scene_target(frame.points, 0.1, 0.1, config, normals=False)
+    assert with_normals.has_normals() and not bare.has_normals()
+    np.testing.assert_array_equal(np.asarray(bare.points), np.asarray(with_normals.points))
+    assert len(bare.points) < len(frame.points)

@@ -61,6 +61,21 @@ def test_modes_are_separated_and_most_probable_first() -> None:
         rotation_modes(probs, grid, symmetry, 0, 0.1)
 
 
+def test_modes_much_less_probable_than_the_first_are_not_taken() -> None:
+    grid = rotation_grid(512)
+    symmetry = parse_symmetry("none")
+    probs = np.full(len(grid), 1e-6)
+    probs[10], probs[200], probs[300] = 0.6, 0.2, 0.01
+    far = [rotation_error_deg(grid[a], grid[b], symmetry) for a, b in ((10, 200), (10, 300), (200, 300))]
+    assert min(far) > 20.0  # three separate modes
+    separation = np.radians(20.0)
+    assert list(rotation_modes(probs, grid, symmetry, 3, separation, min_ratio=0.1)) == [10, 200]
+    assert list(rotation_modes(probs, grid, symmetry, 3, separation, min_ratio=1.0)) == [10]
+    assert len(rotation_modes(probs, grid, symmetry, 3, separation)) == 3
+    with pytest.raises(ValueError, match="min_ratio"):
+        rotation_modes(probs, grid, symmetry, 3, separation, min_ratio=1.5)
+
+
 def test_every_scene_point_takes_its_nearest_samples_instance() -> None:
     rng = np.random.default_rng(1)
     a = rng.normal([0.0, 0.0, 1.0], 0.01, (200, 3))
