@@ -90,7 +90,7 @@ def scene_target(
 ) -> o3d.geometry.PointCloud:
     """Scene points ``crop`` (P, 3) as an ICP target: thinned to a voxel of ``voxel_factor`` diameters (0
     keeps every point), with normals oriented towards the camera unless ``normals`` is False (the
-    point-to-point ICP of the pose search needs none, and estimating them costs as much as a few ICPs)."""
+    point-to-point ICP of the pose search needs none)."""
     target = point_cloud(crop)
     if voxel_factor > 0:
         target = target.voxel_down_sample(voxel_factor * diameter_m)
